@@ -1,0 +1,1 @@
+"""flat_ros: FLAT point cloud registration for ROS 2 (the core imports without rclpy)."""

@@ -1,0 +1,80 @@
+"""Preset configuration: find, load and validate the YAML files that hold every hyper-parameter of the model."""
+from __future__ import annotations
+
+import copy
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+PACKAGE_DIR = Path(__file__).resolve().parent
+WEIGHTS_DIR = PACKAGE_DIR / "weights"
+REQUIRED_SECTIONS = ("preprocessing", "backbone", "transformer", "cross_geometry", "coarse_matching", "patches",
+                     "fine_matching", "estimation", "refinement", "loss")
+
+
+def config_dirs() -> list[Path]:
+    """Where presets are looked up, in order: $FLAT_ROS_CONFIG_DIR, the source checkout, the installed share dir."""
+    dirs = []
+    if os.environ.get("FLAT_ROS_CONFIG_DIR"):
+        dirs.append(Path(os.environ["FLAT_ROS_CONFIG_DIR"]))
+    dirs.append(PACKAGE_DIR.parent / "config")
+    dirs.append(Path(sys.prefix) / "share" / "flat_ros" / "config")
+    return dirs
+
+
+def find_config_file(name: str) -> Path:
+    """Resolve a preset name (``indoor``) or a path to a YAML file; raise FileNotFoundError listing where it looked."""
+    candidate = Path(name)
+    if candidate.suffix in (".yaml", ".yml") and candidate.is_file():
+        return candidate
+    looked = []
+    for directory in config_dirs():
+        path = directory / f"{name}.yaml"
+        looked.append(str(path))
+        if path.is_file():
+            return path
+    raise FileNotFoundError(f"preset '{name}' not found; looked in: {', '.join(looked)}")
+
+
+def load_config(name: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Load a preset (name or path), apply nested ``overrides`` and check that every section is present."""
+    path = find_config_file(name)
+    with open(path, "r", encoding="utf-8") as handle:
+        cfg = yaml.safe_load(handle)
+    if not isinstance(cfg, dict):
+        raise ValueError(f"{path}: a preset must be a YAML mapping")
+    missing = [s for s in REQUIRED_SECTIONS if s not in cfg]
+    if missing:
+        raise ValueError(f"{path}: missing sections {missing}")
+    cfg = merge(cfg, overrides or {})
+    cfg["_source"] = str(path)
+    return cfg
+
+
+def merge(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """Deep-merge ``overrides`` into a copy of ``base``; unknown keys are errors so that typos never pass silently."""
+    out = copy.deepcopy(base)
+    for key, value in overrides.items():
+        if key not in out:
+            raise KeyError(f"unknown configuration key '{key}'")
+        if isinstance(value, dict) and isinstance(out[key], dict):
+            out[key] = merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def resolve_weights(cfg: dict[str, Any], weights: str | os.PathLike | None) -> Path | None:
+    """The weights file to load: the explicit argument, else the preset's default inside the package, else None."""
+    if weights is not None:
+        return Path(weights)
+    default = cfg.get("weights")
+    if not default:
+        return None
+    path = Path(default)
+    if not path.is_absolute():
+        path = WEIGHTS_DIR / path
+    return path if path.is_file() else None

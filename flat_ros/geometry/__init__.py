@@ -1,0 +1,1 @@
+"""Pure geometry (no learning, no ROS): rigid transforms, voxel grids, neighbour pyramids."""

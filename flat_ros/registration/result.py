@@ -1,0 +1,140 @@
+"""The result type every registrar returns, so the node, the CLI and the evaluation tools read one structure."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+#: Covariance floor and cap (per diagonal entry, m^2 / rad^2) so that a published covariance is never 0 or inf.
+COVARIANCE_FLOOR = 1e-6
+COVARIANCE_CAP = 1e3
+
+
+@dataclass
+class Correspondences:
+    """Matched point pairs: source[i] (source frame) corresponds to target[i] (target frame) with scores[i]."""
+
+    source: np.ndarray
+    target: np.ndarray
+    scores: np.ndarray
+
+    @classmethod
+    def empty(cls) -> "Correspondences":
+        """No correspondences (a failed or degenerate registration)."""
+        return cls(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0,)))
+
+    def __len__(self) -> int:
+        return int(self.source.shape[0])
+
+
+@dataclass
+class RefinementInfo:
+    """What an ICP refinement did to the learned estimate."""
+
+    method: str
+    T_before: np.ndarray
+    T_after: np.ndarray
+    fitness: float
+    rmse: float
+    covariance: np.ndarray
+    translation_change: float
+    rotation_change_deg: float
+
+
+@dataclass
+class RegistrationResult:
+    """Outcome of registering a source cloud onto a target cloud.
+
+    ``T_target_source`` maps source points into the target frame (q = R p + t). ``success`` is False when the
+    registrar could not produce a trustworthy estimate; ``reason`` then says why and the transform is identity
+    (never NaN). ``inlier_mask`` flags the correspondences consistent with the final transform.
+    """
+
+    T_target_source: np.ndarray
+    correspondences: Correspondences
+    inlier_mask: np.ndarray
+    inlier_rmse: float
+    timings: dict[str, float]
+    device: str
+    method: str
+    success: bool = True
+    reason: str = ""
+    confidence: float = 0.0
+    T_learned: np.ndarray | None = None
+    refinement: RefinementInfo | None = None
+    covariance: np.ndarray = field(default_factory=lambda: np.eye(6) * COVARIANCE_CAP)
+    num_source_points: int = 0
+    num_target_points: int = 0
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def inliers(self) -> int:
+        """Number of inlier correspondences."""
+        return int(np.count_nonzero(self.inlier_mask))
+
+    @property
+    def inlier_ratio(self) -> float:
+        """Fraction of correspondences that are inliers (0 when there are none)."""
+        n = len(self.correspondences)
+        return self.inliers / n if n else 0.0
+
+    @property
+    def seconds(self) -> float:
+        """Total registration time (sum of the stage timings)."""
+        return float(sum(self.timings.values()))
+
+    @property
+    def status(self) -> str:
+        """'ok' or 'failed'."""
+        return "ok" if self.success else "failed"
+
+    @classmethod
+    def failed(cls, reason: str, method: str, device: str = "cpu", timings: dict[str, float] | None = None,
+               num_source_points: int = 0, num_target_points: int = 0) -> "RegistrationResult":
+        """A result that carries no estimate: identity transform, no correspondences, maximal covariance."""
+        return cls(T_target_source=np.eye(4), correspondences=Correspondences.empty(),
+                   inlier_mask=np.zeros((0,), dtype=bool), inlier_rmse=float("inf"), timings=dict(timings or {}),
+                   device=device, method=method, success=False, reason=reason, confidence=0.0,
+                   num_source_points=num_source_points, num_target_points=num_target_points)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable summary (no per-correspondence arrays)."""
+        out: dict[str, Any] = {
+            "status": self.status,
+            "reason": self.reason,
+            "method": self.method,
+            "device": self.device,
+            "T_target_source": np.asarray(self.T_target_source, dtype=float).tolist(),
+            "num_correspondences": len(self.correspondences),
+            "inliers": self.inliers,
+            "inlier_ratio": self.inlier_ratio,
+            "inlier_rmse": self.inlier_rmse if np.isfinite(self.inlier_rmse) else None,
+            "confidence": self.confidence,
+            "seconds": self.seconds,
+            "timings": dict(self.timings),
+            "covariance": np.asarray(self.covariance, dtype=float).tolist(),
+            "num_source_points": self.num_source_points,
+            "num_target_points": self.num_target_points,
+            "warnings": list(self.warnings),
+        }
+        if self.T_learned is not None:
+            out["T_learned"] = np.asarray(self.T_learned, dtype=float).tolist()
+        if self.refinement is not None:
+            r = self.refinement
+            out["refinement"] = {"method": r.method, "fitness": r.fitness, "rmse": r.rmse,
+                                 "translation_change": r.translation_change,
+                                 "rotation_change_deg": r.rotation_change_deg}
+        return out
+
+
+class Registrar(Protocol):
+    """Anything that registers a source cloud onto a target cloud."""
+
+    name: str
+    device: str
+
+    def register(self, source: np.ndarray, target: np.ndarray,
+                 initial_guess: np.ndarray | None = None) -> RegistrationResult:
+        """Estimate T_target_source for two (N, 3) clouds in metres, each in its own frame."""
+        ...
