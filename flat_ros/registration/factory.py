@@ -1,0 +1,24 @@
+"""Build a registrar by name, so the node, the CLI and the evaluation tools choose methods the same way."""
+from __future__ import annotations
+
+from typing import Any
+
+from flat_ros.registration.result import Registrar
+
+METHODS = ("flat", "fpfh_ransac")
+
+
+def build_registrar(method: str = "flat", preset: str = "indoor", weights: str | None = None,
+                    device: str = "auto", refine: str = "none", **options: Any) -> Registrar:
+    """A registrar for ``method`` ('flat' or 'fpfh_ransac'), configured from ``preset``.
+
+    ``fpfh_ransac`` takes its voxel size from ``options['voxel_size']``, else 5 cm indoor / 0.5 m outdoor.
+    """
+    if method == "fpfh_ransac":
+        from flat_ros.registration.baseline import FpfhRansacRegistrar
+        voxel = options.pop("voxel_size", 0.05 if preset.startswith("indoor") else 0.5)
+        return FpfhRansacRegistrar(voxel_size=voxel, **options)
+    if method == "flat":
+        from flat_ros.registration.flat_registrar import FlatRegistrar
+        return FlatRegistrar(preset=preset, weights=weights, device=device, refine=refine, **options)
+    raise ValueError(f"unknown registration method '{method}'; choose one of {', '.join(METHODS)}")
