@@ -43,6 +43,8 @@ coarse_matching:
   tau_c: 0.15                      # keep MNN pairs with score >= tau_c
   max_correspondences: 256         # cap on coarse pairs (highest scores)
   min_correspondences: 3           # fall back to top-k when fewer pass tau_c
+  temperature_init: 0.1            # scores = -C / temperature (learnable, > 0)
+  dustbin_init: -5.0               # initial dustbin score (learnable); break-even cost 0.5 at T = 0.1
   overlap_head: true               # superpoint overlap scores mu concatenated before the decoder (Sec. 3.3)
 patches:
   num_points_in_patch: 128         # K
@@ -50,6 +52,7 @@ patches:
 fine_matching:
   sinkhorn_iterations: 100
   min_score: 0.0                   # drop fine correspondences scored below this
+  dustbin_init: 1.0                # initial dustbin score (learnable), as GeoTransformer
 estimation:
   method: lgr                      # lgr (local-to-global) or ransac
   acceptance_radius: 0.6           # inlier threshold (m)
@@ -60,6 +63,10 @@ estimation:
   ransac_distance: 0.3
 refinement:
   method: none                     # none | kiss_icp | open3d
+  open3d_variant: point_to_plane   # point_to_plane | gicp (method open3d)
+  max_iterations: 50               # ICP iterations (both back ends)
+  kiss_max_points_per_voxel: 20    # KISS-ICP voxel hash map capacity
+  kiss_convergence_criterion: 0.0001   # KISS-ICP stops when the pose update is smaller
   max_correspondence_distance: 1.0
   voxel_size: 0.5
 loss:

@@ -1,0 +1,27 @@
+# Training recipe for the outdoor preset on simulator data (flat-ros train --config config/train_outdoor.yaml).
+preset: outdoor
+output_dir: runs/outdoor
+seed: 11
+data:
+  source: simulator              # simulator | pairs (a pairs-format directory, see data_dir) | 3dmatch | kitti
+  kind: outdoor
+  train_seed_start: 0            # training pairs use seeds [start, start + steps); test sets use seeds >= 10^6
+  overlap_range: [0.3, 0.95]
+  val_seed_start: 500000
+  val_pairs: 16
+  data_dir: null
+  num_workers: 1
+  augment: true
+optim:
+  lr: 1.0e-4
+  weight_decay: 1.0e-6
+  lr_decay: 0.95                 # multiplied per epoch
+  grad_clip: 10.0
+  epochs: 40
+  steps_per_epoch: 200
+  amp: true                      # mixed precision, used only on CUDA
+training:
+  num_fine_pairs: 128            # ground-truth superpoint pairs (highest overlap) supervised by the fine loss
+  min_pair_overlap: 0.1          # a superpoint pair counts as positive above this overlap ratio
+  checkpoint_every: 50           # steps
+  log_every: 10

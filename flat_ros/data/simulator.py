@@ -1,0 +1,301 @@
+"""The synthetic sensor simulator: registration pairs with measured overlap, and LiDAR drives around a street loop.
+
+Everything is deterministic from an integer seed. A pair's overlap is measured (``flat_ros.geometry.overlap``), not
+assumed: the second viewpoint is moved away from the first by a bisection on the displacement until the measured
+overlap lands near a target drawn uniformly from the requested range, so pairs spread over that range (including the
+3DLoMatch band, 10-30 %).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from flat_ros.data.scenes import IndoorScene, StreetScene, indoor_room, street_loop
+from flat_ros.data.sensors import RGBDCamera, SpinningLidar, make_raycaster
+from flat_ros.geometry.preprocess import grid_subsample
+from flat_ros.geometry.overlap import overlap_ratio
+from flat_ros.geometry.transforms import invert_transform
+
+KINDS = ("indoor", "outdoor")
+#: Voxel sizes the pairs are made for (the presets' input voxels) and the overlap radius, in voxels.
+INDOOR_VOXEL = 0.025
+OUTDOOR_VOXEL = 0.3
+OVERLAP_RADIUS_VOXELS = 2.0
+#: Fewest points a source cloud must have before it is used.
+MIN_CLOUD_POINTS = 1000
+CATEGORIES = {"indoor": "indoor-sim-rgbd", "outdoor": "outdoor-sim-lidar"}
+
+
+@dataclass
+class SimPair:
+    """A simulated registration pair; each cloud is in its own sensor frame and ``T_target_source`` aligns them."""
+
+    id: str
+    category: str
+    source: np.ndarray
+    target: np.ndarray
+    T_target_source: np.ndarray
+    overlap: float
+    meta: dict = field(default_factory=dict)
+
+
+@dataclass
+class SimDrive:
+    """A LiDAR drive: scans in the sensor frame, their world_T_sensor poses and time stamps (seconds)."""
+
+    scans: list[np.ndarray]
+    poses: list[np.ndarray]
+    stamps: list[float]
+    meta: dict = field(default_factory=dict)
+
+
+def _streams(seed: int, salt: int, count: int) -> list[np.random.Generator]:
+    """Independent generators for scene, poses and sensor noise, so that changing one never shifts the others."""
+    if not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    return [np.random.default_rng(s) for s in np.random.SeedSequence([int(seed), salt]).spawn(count)]
+
+
+def _check_overlap_range(overlap_range: tuple[float, float]) -> tuple[float, float]:
+    lo, hi = (float(v) for v in overlap_range)
+    if not 0.0 <= lo < hi <= 1.0:
+        raise ValueError(f"overlap_range must satisfy 0 <= lo < hi <= 1, got {overlap_range}")
+    return lo, hi
+
+
+@dataclass
+class _Candidate:
+    cloud: np.ndarray
+    T_target_source: np.ndarray
+    overlap: float
+    parameter: float
+
+
+def _search_overlap(render: Callable[[float], _Candidate | None], bounds: tuple[float, float], goal: float,
+                    overlap_range: tuple[float, float], iterations: int = 7) -> _Candidate | None:
+    """Bisect a displacement parameter (overlap falls as it grows) until the overlap is near ``goal``.
+
+    ``render`` returns None for an unusable viewpoint (treated as too little overlap). The first candidate within
+    ``tolerance`` of the goal and inside the range wins; otherwise the in-range candidate closest to the goal.
+    """
+    lo_range, hi_range = overlap_range
+    tolerance = max(0.03, (hi_range - lo_range) / 10)
+    lo, hi = bounds
+    best: _Candidate | None = None
+    for _ in range(iterations):
+        mid = (lo + hi) / 2
+        candidate = render(mid)
+        overlap = candidate.overlap if candidate is not None else 0.0
+        if candidate is not None and lo_range <= overlap <= hi_range:
+            if best is None or abs(overlap - goal) < abs(best.overlap - goal):
+                best = candidate
+            if abs(overlap - goal) <= tolerance:
+                break
+        if overlap > goal:
+            lo = mid
+        else:
+            hi = mid
+    return best
+
+
+# ---------------------------------------------------------------------------------------------------------- indoor
+
+def _camera_pose(position: np.ndarray, yaw: float, pitch: float) -> np.ndarray:
+    """world_T_camera of an optical frame (x right, y down, z forward) looking along yaw/pitch, no roll."""
+    forward = np.array([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)])
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([right, np.cross(forward, right), forward], axis=1)
+    T[:3, 3] = position
+    return T
+
+
+def _free_position(scene: IndoorScene, rng: np.random.Generator, tries: int = 100) -> np.ndarray:
+    """A camera position inside the room, away from walls and furniture."""
+    for _ in range(tries):
+        xy = rng.uniform(scene.room_min[:2] + 0.4, scene.room_max[:2] - 0.4)
+        position = np.array([xy[0], xy[1], rng.uniform(1.0, min(1.8, scene.room_max[2] - 0.4))])
+        if scene.is_free(position):
+            return position
+    raise RuntimeError("simulator: no free camera position found in the room")
+
+
+@dataclass
+class _Sweep:
+    """A short hand-held sweep: the camera drifts by ``drift`` metres and turns by ``turn`` radians over the frames."""
+
+    drift: np.ndarray
+    turn: float
+    pitch: float
+
+    @classmethod
+    def random(cls, rng: np.random.Generator) -> "_Sweep":
+        angle = rng.uniform(0, 2 * np.pi)
+        drift = rng.uniform(0.1, 0.5) * np.array([np.cos(angle), np.sin(angle), rng.uniform(-0.2, 0.2)])
+        return cls(drift, rng.uniform(-0.6, 0.6), rng.uniform(-0.45, 0.05))
+
+    def poses(self, position: np.ndarray, yaw: float, frames: int) -> list[np.ndarray]:
+        return [_camera_pose(position + f * self.drift, yaw + f * self.turn, self.pitch)
+                for f in np.linspace(0.0, 1.0, frames)]
+
+
+def _indoor_pair(seed: int, overlap_range: tuple[float, float], frames: int, max_attempts: int) -> SimPair:
+    scene_rng, pose_rng, noise_rng = _streams(seed, 1, 3)
+    scene = indoor_room(scene_rng)
+    raycaster = make_raycaster(scene.mesh)
+    camera = RGBDCamera()
+    goal = pose_rng.uniform(*overlap_range)
+    radius = OVERLAP_RADIUS_VOXELS * INDOOR_VOXEL
+    for attempt in range(max_attempts):
+        position, yaw = _free_position(scene, pose_rng), pose_rng.uniform(0, 2 * np.pi)
+        sweep_a, sweep_b = _Sweep.random(pose_rng), _Sweep.random(pose_rng)
+        source_poses = sweep_a.poses(position, yaw, frames)
+        source = camera.fragment(raycaster, source_poses, noise_rng, INDOOR_VOXEL)
+        if len(source) < MIN_CLOUD_POINTS:
+            continue
+        heading = pose_rng.uniform(0, 2 * np.pi)
+        direction = np.array([np.cos(heading), np.sin(heading), 0.0])
+        max_shift, max_turn = pose_rng.uniform(1.5, 4.0), pose_rng.choice([-1.0, 1.0]) * pose_rng.uniform(1.0, 2.6)
+
+        def render(s: float) -> _Candidate | None:
+            start = position + s * max_shift * direction
+            if not scene.is_free(start):
+                return None
+            target_poses = sweep_b.poses(start, yaw + s * max_turn, frames)
+            target = camera.fragment(raycaster, target_poses, noise_rng, INDOOR_VOXEL)
+            T = invert_transform(target_poses[0]) @ source_poses[0]
+            return _Candidate(target, T, overlap_ratio(source, target, T, radius), s)
+
+        best = _search_overlap(render, (0.0, 1.0), goal, overlap_range)
+        if best is not None:
+            meta = {"seed": int(seed), "attempt": attempt, "goal_overlap": round(float(goal), 4),
+                    "translation_m": round(float(np.linalg.norm(best.T_target_source[:3, 3])), 4),
+                    "frames": frames, "voxel_size": INDOOR_VOXEL, **scene.meta}
+            return SimPair(f"sim-indoor-{seed:08d}", CATEGORIES["indoor"], source, best.cloud,
+                           best.T_target_source, best.overlap, meta)
+    raise RuntimeError(f"simulate_pair: indoor seed {seed}: no pair with overlap in {overlap_range} after "
+                       f"{max_attempts} attempts")
+
+
+# ---------------------------------------------------------------------------------------------------------- outdoor
+
+def _outdoor_pair(seed: int, overlap_range: tuple[float, float], separation_range_m: tuple[float, float],
+                  lidar: SpinningLidar, max_attempts: int) -> SimPair:
+    scene_rng, pose_rng, noise_rng = _streams(seed, 2, 3)
+    scene = street_loop(scene_rng)
+    raycaster = make_raycaster(scene.mesh)
+    goal = pose_rng.uniform(*overlap_range)
+    radius = OVERLAP_RADIUS_VOXELS * OUTDOOR_VOXEL
+    for attempt in range(max_attempts):
+        s0 = pose_rng.uniform(0.0, scene.route.length)
+        sign = pose_rng.choice([-1.0, 1.0])
+        lateral_a, lateral_b = pose_rng.uniform(-1.5, 1.5, 2)
+        world_T_source = scene.sensor_pose(s0, lateral_a)
+        source = lidar.scan(raycaster, world_T_source, noise_rng)
+        source_voxels = grid_subsample(source, OUTDOOR_VOXEL)
+        if len(source_voxels) < MIN_CLOUD_POINTS:
+            continue
+
+        def render(d: float) -> _Candidate:
+            world_T_target = scene.sensor_pose(s0 + sign * d, lateral_b)
+            target = lidar.scan(raycaster, world_T_target, noise_rng)
+            T = invert_transform(world_T_target) @ world_T_source
+            overlap = overlap_ratio(source_voxels, grid_subsample(target, OUTDOOR_VOXEL), T, radius)
+            return _Candidate(target, T, overlap, d)
+
+        best = _search_overlap(render, separation_range_m, goal, overlap_range)
+        if best is not None:
+            meta = {"seed": int(seed), "attempt": attempt, "goal_overlap": round(float(goal), 4),
+                    "separation_m": round(float(np.linalg.norm(best.T_target_source[:3, 3])), 4),
+                    "route_distance_m": round(float(best.parameter), 4), "voxel_size": OUTDOOR_VOXEL,
+                    **scene.meta}
+            return SimPair(f"sim-outdoor-{seed:08d}", CATEGORIES["outdoor"], source, best.cloud,
+                           best.T_target_source, best.overlap, meta)
+    raise RuntimeError(f"simulate_pair: outdoor seed {seed}: no pair with overlap in {overlap_range} within "
+                       f"separations {separation_range_m} m after {max_attempts} attempts")
+
+
+def simulate_pair(kind: str, seed: int, overlap_range: tuple[float, float] = (0.1, 0.9), *,
+                  separation_range_m: tuple[float, float] = (0.0, 60.0), frames: int = 5,
+                  lidar: SpinningLidar | None = None, max_attempts: int = 4) -> SimPair:
+    """One pair of ``kind`` 'indoor' (fused RGB-D fragments) or 'outdoor' (LiDAR scans), deterministic from ``seed``.
+
+    The overlap goal is drawn uniformly from ``overlap_range``; the returned pair's measured overlap (fraction of
+    source points with a target point within 2 voxels after the ground truth; voxels of 2.5 cm indoor, 0.3 m
+    outdoor) lies in that range. Outdoor pairs are ``separation_range_m`` apart along the road (use (10, 60) for the
+    KITTI protocol); indoor fragments fuse ``frames`` depth frames. Raises RuntimeError when no viewpoint gives an
+    overlap in range (narrow ranges far from what the scene allows).
+    """
+    if kind not in KINDS:
+        raise ValueError(f"simulate_pair: kind must be one of {KINDS}, got {kind!r}")
+    overlap_range = _check_overlap_range(overlap_range)
+    if frames < 1 or max_attempts < 1:
+        raise ValueError(f"simulate_pair: frames and max_attempts must be >= 1, got {frames}, {max_attempts}")
+    if kind == "indoor":
+        return _indoor_pair(seed, overlap_range, frames, max_attempts)
+    lo, hi = (float(v) for v in separation_range_m)
+    if not 0.0 <= lo < hi:
+        raise ValueError(f"simulate_pair: separation_range_m must satisfy 0 <= lo < hi, got {separation_range_m}")
+    return _outdoor_pair(seed, overlap_range, (lo, hi), lidar or SpinningLidar(), max_attempts)
+
+
+def simulate_drive(seed: int, num_scans: int, spacing_m: float = 1.0, *, speed_mps: float = 10.0,
+                   loop_length_m: float | None = None, lidar: SpinningLidar | None = None) -> SimDrive:
+    """A LiDAR drive of ``num_scans`` scans ``spacing_m`` apart around a street loop, deterministic from ``seed``.
+
+    The loop is sized so that the drive goes about 10 % past its start (clamped to 80-400 m; longer drives lap it
+    again), so the last scans revisit the first place and loop closures exist; ``meta['closes_loop']`` says whether
+    that happened. Stamps assume a constant ``speed_mps``. Poses are world_T_sensor with z along the ground normal.
+    """
+    if not isinstance(num_scans, (int, np.integer)) or num_scans < 1:
+        raise ValueError(f"simulate_drive: num_scans must be a positive integer, got {num_scans!r}")
+    if not (np.isfinite(spacing_m) and spacing_m > 0) or not (np.isfinite(speed_mps) and speed_mps > 0):
+        raise ValueError(f"simulate_drive: spacing_m and speed_mps must be positive, got {spacing_m}, {speed_mps}")
+    scene_rng, pose_rng, noise_rng = _streams(seed, 3, 3)
+    distance = (num_scans - 1) * spacing_m
+    length = loop_length_m if loop_length_m is not None else float(np.clip(distance / 1.1, 80.0, 400.0))
+    scene: StreetScene = street_loop(scene_rng, length)
+    raycaster = make_raycaster(scene.mesh)
+    lidar = lidar or SpinningLidar()
+    start = pose_rng.uniform(0.0, scene.route.length)
+    wobble_amplitude, wobble_period = pose_rng.uniform(0.0, 0.8), pose_rng.uniform(40.0, 120.0)
+    scans, poses, stamps = [], [], []
+    for i in range(num_scans):
+        s = start + i * spacing_m
+        pose = scene.sensor_pose(s, wobble_amplitude * np.sin(2 * np.pi * s / wobble_period))
+        scans.append(lidar.scan(raycaster, pose, noise_rng))
+        poses.append(pose)
+        stamps.append(i * spacing_m / speed_mps)
+    meta = {"seed": int(seed), "loop_length_m": round(scene.route.length, 3),
+            "laps": round(distance / scene.route.length, 4), "closes_loop": bool(distance >= scene.route.length),
+            **scene.meta}
+    return SimDrive(scans, poses, stamps, meta)
+
+
+def write_pairs_dir(out_dir: str | Path, pairs: list[SimPair]) -> Path:
+    """Write ``pairs`` in the pairs format (pairs.json + clouds/<id>_{source,target}.npy); returns pairs.json's path.
+
+    An existing pairs.json in ``out_dir`` is replaced. Extra keys (``overlap``, ``meta``) ride along in the JSON.
+    """
+    out = Path(out_dir)
+    (out / "clouds").mkdir(parents=True, exist_ok=True)
+    ids = [p.id for p in pairs]
+    if len(set(ids)) != len(ids):
+        raise ValueError("write_pairs_dir: pair ids must be unique")
+    entries = []
+    for pair in pairs:
+        names = {}
+        for role in ("source", "target"):
+            names[role] = f"clouds/{pair.id}_{role}.npy"
+            np.save(out / names[role], np.asarray(getattr(pair, role), dtype=np.float32))
+        entries.append({"id": pair.id, "category": pair.category, "source": names["source"],
+                        "target": names["target"], "T_target_source": np.asarray(pair.T_target_source).tolist(),
+                        "overlap": round(float(pair.overlap), 6), "meta": pair.meta})
+    path = out / "pairs.json"
+    path.write_text(json.dumps(entries, indent=1), encoding="utf-8")
+    return path

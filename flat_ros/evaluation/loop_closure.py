@@ -1,0 +1,237 @@
+"""Loop-closure checking: accept or reject candidate pairs, and measure how trustworthy the acceptance is.
+
+A candidate is *accepted* when registration succeeded with confidence >= ``min_confidence`` and at least
+``min_inliers`` inliers. Against ground truth a candidate is a *true loop* when the scans really overlap (overlap
+>= ``min_overlap``, or the ``is_loop`` flag of the candidates file). An accepted candidate counts as a true positive
+only when it is a true loop AND its transform is correct: a wrong transform accepted into a pose graph wrecks the
+map as surely as a false loop, so both are false positives. Recall is over the true loops.
+"""
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen before pyplot is imported)
+import numpy as np  # noqa: E402
+
+from flat_ros.bags.pair_policies import Pair  # noqa: E402
+from flat_ros.bags.reader import CloudFrame  # noqa: E402
+from flat_ros.evaluation.bag_eval import PairRecord  # noqa: E402
+
+TRUE_WORDS = {"1", "true", "yes", "y", "t"}
+FALSE_WORDS = {"0", "false", "no", "n", "f"}
+
+
+@dataclass
+class AcceptancePolicy:
+    """The thresholds a loop closure must pass to be accepted."""
+
+    min_confidence: float = 0.0
+    min_inliers: int = 0
+
+    def accepts(self, record: PairRecord) -> bool:
+        """True when the registration succeeded and passes both thresholds."""
+        return (record.status == "ok" and record.confidence >= self.min_confidence
+                and record.inliers >= self.min_inliers)
+
+
+@dataclass
+class LoopDecision:
+    """One candidate: the verdict, and (with ground truth) whether it is a true loop with a correct transform."""
+
+    target_index: int
+    source_index: int
+    accepted: bool
+    confidence: float
+    inliers: int
+    reason: str
+    T_target_source: list[list[float]]
+    true_loop: bool | None = None
+    correct_transform: bool | None = None
+
+    @property
+    def true_positive(self) -> bool:
+        """Accepted, a true loop, and the transform is within the success bounds."""
+        return bool(self.accepted and self.true_loop and self.correct_transform)
+
+    @property
+    def good(self) -> bool:
+        """What an ideal checker accepts: a true loop whose estimate is correct."""
+        return bool(self.true_loop and self.correct_transform)
+
+
+def decide(records: Sequence[PairRecord], policy: AcceptancePolicy, min_overlap: float = 0.3,
+           flags: Sequence[bool | None] | None = None) -> list[LoopDecision]:
+    """Verdicts for evaluated candidates; ``flags`` (``is_loop`` from the candidates file, aligned with
+    ``records``, None where absent) override the overlap rule."""
+    if flags is not None and len(flags) != len(records):
+        raise ValueError(f"{len(flags)} is_loop flags for {len(records)} candidates")
+    decisions = []
+    for number, r in enumerate(records):
+        accepted = policy.accepts(r)
+        reason = r.reason if r.status != "ok" else ("" if accepted else "below the acceptance thresholds")
+        decision = LoopDecision(r.target_index, r.source_index, accepted, r.confidence, r.inliers, reason, r.T_est)
+        if flags is not None and flags[number] is not None:
+            decision.true_loop = flags[number]
+        elif r.overlap is not None:
+            decision.true_loop = r.overlap >= min_overlap
+        if r.T_gt is not None:
+            decision.correct_transform = r.correct
+        decisions.append(decision)
+    return decisions
+
+
+def _ratio(numerator: int, denominator: int) -> float | None:
+    return numerator / denominator if denominator else None
+
+
+def precision_recall(decisions: Sequence[LoopDecision]) -> dict[str, Any]:
+    """Counts, precision and recall of the acceptances (None where undefined: nothing accepted / no true loops)."""
+    judged = [d for d in decisions if d.true_loop is not None and d.correct_transform is not None]
+    if not judged:
+        raise ValueError("precision and recall need ground truth for the candidates")
+    tp = sum(d.true_positive for d in judged)
+    fp = sum(d.accepted and not d.true_positive for d in judged)
+    positives = sum(d.true_loop for d in judged)
+    return {"candidates": len(judged), "true_loops": positives, "accepted": tp + fp, "true_positives": tp,
+            "false_positives": fp, "false_negatives": positives - tp,
+            "precision": _ratio(tp, tp + fp), "recall": _ratio(tp, positives)}
+
+
+@dataclass
+class PrCurve:
+    """Precision and recall when accepting every eligible candidate with confidence >= each threshold."""
+
+    thresholds: np.ndarray
+    precision: np.ndarray
+    recall: np.ndarray
+    full_precision_threshold: float | None
+    full_precision_recall: float | None
+
+
+def pr_curve(records: Sequence[PairRecord], decisions: Sequence[LoopDecision], policy: AcceptancePolicy) -> PrCurve:
+    """Sweep the confidence threshold over the eligible candidates (registered, enough inliers).
+
+    ``full_precision_threshold`` is the lowest threshold at which no accepted candidate is a false positive (None
+    when even the most confident candidate is one); the recall it keeps is reported alongside.
+    """
+    positives = sum(bool(d.true_loop) for d in decisions)
+    eligible = sorted(((r.confidence, d.good) for r, d in zip(records, decisions)
+                       if r.status == "ok" and r.inliers >= policy.min_inliers), key=lambda item: -item[0])
+    thresholds, precision, recall = [], [], []
+    tp = fp = 0
+    full_threshold, full_recall = None, None
+    index = 0
+    while index < len(eligible):
+        threshold = eligible[index][0]
+        while index < len(eligible) and eligible[index][0] == threshold:
+            tp += eligible[index][1]
+            fp += not eligible[index][1]
+            index += 1
+        thresholds.append(threshold)
+        precision.append(tp / (tp + fp))
+        recall.append(tp / positives if positives else 0.0)
+        if fp == 0 and tp > 0:
+            full_threshold, full_recall = threshold, recall[-1]
+    return PrCurve(np.array(thresholds), np.array(precision), np.array(recall), full_threshold, full_recall)
+
+
+def plot_pr_curve(curve: PrCurve, chosen: dict[str, Any], path: Path) -> None:
+    """The precision-recall curve over confidence, with the chosen operating point and the 100%-precision point."""
+    figure, axes = plt.subplots(figsize=(6, 5))
+    if len(curve.thresholds):
+        axes.step(curve.recall, curve.precision, where="post", color="tab:blue", label="over confidence")
+    if chosen.get("precision") is not None and chosen.get("recall") is not None:
+        axes.plot([chosen["recall"]], [chosen["precision"]], "o", color="tab:orange", label="chosen thresholds")
+    if curve.full_precision_threshold is not None:
+        axes.plot([curve.full_precision_recall], [1.0], "*", ms=12, color="tab:green",
+                  label=f"100% precision at conf >= {curve.full_precision_threshold:.3g}")
+    axes.set_xlim(-0.02, 1.02)
+    axes.set_ylim(0.0, 1.05)
+    axes.set_xlabel("recall")
+    axes.set_ylabel("precision")
+    axes.set_title("loop-closure acceptance")
+    axes.legend(loc="lower left")
+    figure.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(figure)
+
+
+def write_decisions(decisions: Sequence[LoopDecision], out_dir: Path) -> list[Path]:
+    """decisions.csv (transform as 16 row-major numbers) and decisions.json."""
+    paths = [out_dir / "decisions.csv", out_dir / "decisions.json"]
+    rows = [asdict(d) for d in decisions]
+    with open(paths[0], "w", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(LoopDecision.__dataclass_fields__))
+        writer.writeheader()
+        for row in rows:
+            row["T_target_source"] = " ".join(f"{v:.9g}" for v in np.ravel(row["T_target_source"]))
+            writer.writerow({k: "" if v is None else v for k, v in row.items()})
+    paths[1].write_text(json.dumps([asdict(d) for d in decisions], indent=1), encoding="utf-8")
+    return paths
+
+
+def _flag(value: Any, where: str) -> bool:
+    text = str(value).strip().lower()
+    if text in TRUE_WORDS:
+        return True
+    if text in FALSE_WORDS:
+        return False
+    raise ValueError(f"{where}: is_loop must be true/false or 1/0, got {value!r}")
+
+
+def read_candidates(path: str | Path, sources: Sequence[CloudFrame], targets: Sequence[CloudFrame],
+                    stamp_tolerance_s: float = 0.05) -> tuple[list[Pair], list[bool | None]]:
+    """Candidate pairs from a CSV (header row) or JSON (list of objects) file, and their ``is_loop`` flags.
+
+    Each candidate names its scans by cloud index (``target``, ``source``: the n-th cloud of the topic) or by stamp
+    (``target_stamp``, ``source_stamp``: seconds, matched to the nearest cloud within ``stamp_tolerance_s``). The
+    returned pairs are positions in ``targets`` / ``sources``; a scan that is not there (e.g. dropped for lack of
+    ground truth) is an error.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"candidates file '{path}' does not exist")
+    if path.suffix.lower() == ".json":
+        rows = json.loads(path.read_text(encoding="utf-8"))
+        if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+            raise ValueError(f"{path}: a JSON candidates file is a list of objects")
+    else:
+        with open(path, newline="", encoding="utf-8") as handle:
+            rows = list(csv.DictReader(handle))
+    if not rows:
+        raise ValueError(f"{path}: no candidates")
+    pairs, flags = [], []
+    for number, row in enumerate(rows, start=1):
+        where = f"{path} candidate {number}"
+        pairs.append(Pair(_scan(row, "target", targets, stamp_tolerance_s, where),
+                          _scan(row, "source", sources, stamp_tolerance_s, where)))
+        flags.append(_flag(row["is_loop"], where) if row.get("is_loop") not in (None, "") else None)
+    return pairs, flags
+
+
+def _scan(row: dict[str, Any], role: str, frames: Sequence[CloudFrame], tolerance_s: float, where: str) -> int:
+    """The position in ``frames`` of the scan a candidate names, by cloud index or by stamp."""
+    if row.get(role) not in (None, ""):
+        try:
+            index = int(row[role])
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"{where}: {role} must be an integer scan index, got {row[role]!r}") from error
+        positions = {frame.index: position for position, frame in enumerate(frames)}
+        if index not in positions:
+            raise ValueError(f"{where}: no usable cloud with index {index} (clouds without ground truth or "
+                             "undecodable ones are left out)")
+        return positions[index]
+    if row.get(f"{role}_stamp") not in (None, ""):
+        stamps = np.array([frame.stamp_ns for frame in frames], dtype=np.int64)
+        wanted = int(round(float(row[f"{role}_stamp"]) * 1e9))
+        index = int(np.argmin(np.abs(stamps - wanted)))
+        if abs(int(stamps[index]) - wanted) > tolerance_s * 1e9:
+            raise ValueError(f"{where}: no cloud within {tolerance_s} s of {role}_stamp {row[f'{role}_stamp']}")
+        return index
+    raise ValueError(f"{where}: give '{role}' (scan index) or '{role}_stamp' (seconds)")

@@ -1,0 +1,83 @@
+"""Fine (point) matching inside every coarse pair of patches by dustbin optimal transport (paper Sec. 3.3).
+
+For the b-th coarse pair, the K source-patch features and the K' target-patch features give scores
+``f_k . f_l / sqrt(C)``; padded patch members are masked out and Sinkhorn with a learnable dustbin (shared
+``sinkhorn.py``) gives a log assignment. ``extract`` keeps the best-scoring entry of every row and of every column
+of the real block (the dustbin is not a candidate), takes the union over rows and columns without duplicates, and
+concatenates the pairs of all patches. Each correspondence remembers its patch pair, which local-to-global
+registration needs to form one hypothesis per pair.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from torch import nn
+
+from flat_ros.matching import config_value
+from flat_ros.matching.sinkhorn import DustbinSinkhorn
+
+SECTION = "fine_matching"
+
+
+def _check_patches(feats_or_points: torch.Tensor, mask: torch.Tensor, name: str) -> None:
+    """Raise ValueError unless ``feats_or_points`` is (B, K, C) and ``mask`` is its (B, K) bool mask."""
+    if feats_or_points.ndim != 3:
+        raise ValueError(f"{name} must have shape (B, K, C), got {tuple(feats_or_points.shape)}")
+    if tuple(mask.shape) != tuple(feats_or_points.shape[:2]) or mask.dtype != torch.bool:
+        raise ValueError(f"the mask of {name} must be a bool tensor of shape {tuple(feats_or_points.shape[:2])}, "
+                         f"got {mask.dtype} {tuple(mask.shape)}")
+
+
+class FineMatcher(nn.Module):
+    """Patch-to-patch matcher built from the ``fine_matching`` section of a preset.
+
+    Keys: ``sinkhorn_iterations``, ``min_score`` (fine correspondences scoring below it are dropped) and
+    ``dustbin_init`` (initial dustbin score, learnable).
+    """
+
+    def __init__(self, cfg: dict[str, Any]) -> None:
+        super().__init__()
+        self.min_score = float(config_value(cfg, SECTION, "min_score"))
+        if not 0.0 <= self.min_score <= 1.0:
+            raise ValueError(f"fine_matching.min_score must lie in [0, 1], got {self.min_score}")
+        self.sinkhorn = DustbinSinkhorn(int(config_value(cfg, SECTION, "sinkhorn_iterations")),
+                                        float(config_value(cfg, SECTION, "dustbin_init")))
+
+    def forward(self, feats_p: torch.Tensor, feats_q: torch.Tensor, mask_p: torch.Tensor,
+                mask_q: torch.Tensor) -> torch.Tensor:
+        """Log assignment (B, K + 1, K' + 1) for patch features (B, K, C), (B, K', C) and masks (B, K), (B, K')."""
+        _check_patches(feats_p, mask_p, "feats_p")
+        _check_patches(feats_q, mask_q, "feats_q")
+        if feats_p.shape[0] != feats_q.shape[0] or feats_p.shape[2] != feats_q.shape[2]:
+            raise ValueError("source and target patches must agree in batch size and channels, got "
+                             f"{tuple(feats_p.shape)} and {tuple(feats_q.shape)}")
+        scores = torch.einsum("bkc,blc->bkl", feats_p, feats_q) / math.sqrt(feats_p.shape[2])
+        return self.sinkhorn(scores, mask_p, mask_q)
+
+    @torch.no_grad()
+    def extract(self, log_assignment: torch.Tensor, points_p: torch.Tensor, points_q: torch.Tensor,
+                mask_p: torch.Tensor, mask_q: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Fine correspondences (source points (n, 3), target points (n, 3), scores (n,), patch-pair index (n,)).
+
+        ``points_p`` (B, K, 3) and ``points_q`` (B, K', 3) are the patch members' coordinates, ``mask_p`` and
+        ``mask_q`` their validity. Ordered by patch pair, then by source row, then by target column.
+        """
+        _check_patches(points_p, mask_p, "points_p")
+        _check_patches(points_q, mask_q, "points_q")
+        batch, k, k2 = points_p.shape[0], points_p.shape[1], points_q.shape[1]
+        if tuple(log_assignment.shape) != (batch, k + 1, k2 + 1):
+            raise ValueError(f"log_assignment must have shape {(batch, k + 1, k2 + 1)}, "
+                             f"got {tuple(log_assignment.shape)}")
+        valid = mask_p[:, :, None] & mask_q[:, None, :]
+        scores = log_assignment[:, :-1, :-1].exp().masked_fill(~valid, -1.0)
+        rows_best = scores.argmax(dim=2, keepdim=True)
+        cols_best = scores.argmax(dim=1, keepdim=True)
+        selected = torch.zeros_like(valid)
+        selected.scatter_(2, rows_best, True)
+        selected.scatter_(1, cols_best, True)
+        selected &= valid & (scores >= self.min_score)
+        pair, row, col = selected.nonzero(as_tuple=True)
+        return points_p[pair, row], points_q[pair, col], scores[pair, row, col], pair

@@ -1,0 +1,104 @@
+"""Sinusoidal embeddings of scalars and a memory-light, differentiable lookup for ``Linear(sinusoid(x / sigma))``.
+
+The geometric embeddings of GeoTransformer and FLAT apply a linear map to the sinusoidal embedding (Vaswani et al.
+2017) of a scalar (a distance, an angle, a transport score) and then take a maximum over k neighbours. Done
+literally this builds an N x M x k x width tensor (0.5 GB at N = 400 for the self-attention alone). But
+``u -> Linear(sinusoid(u))`` is a function of ONE variable, so :class:`SinusoidLookup` tabulates it on a grid of
+``u = x / sigma`` and interpolates linearly: the table is rebuilt at every call from the current Linear weights
+(gradient reaches them through the table rows) and the interpolation weights depend on ``x / sigma`` (gradient
+reaches a learnable sigma through the slope of the interpolant). :meth:`SinusoidLookup.max_over` aggregates the
+maximum over k in a running maximum, one (rows, width) slice at a time, in row chunks that stay in cache, so the
+k-fold tensor never exists.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+# Rows of the (rows, k) input processed per step of the running maximum: small enough that a chunk's
+# (rows, width) slices stay in the CPU cache, large enough that the Python loop overhead is negligible.
+_CHUNK_ROWS = 8192
+
+
+def sinusoidal_embedding(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """Vaswani's sinusoidal embedding of every scalar in ``x``: shape ``x.shape + (dim,)``.
+
+    Channel 2i is ``sin(x * w_i)`` and channel 2i+1 is ``cos(x * w_i)`` with ``w_i = 10000^(-2i / dim)``.
+    """
+    if dim < 2 or dim % 2:
+        raise ValueError(f"sinusoidal embedding width must be an even number >= 2, got {dim}")
+    freqs = torch.exp(torch.arange(0, dim, 2, device=x.device, dtype=x.dtype) * (-math.log(10000.0) / dim))
+    angles = x.unsqueeze(-1) * freqs
+    return torch.stack([torch.sin(angles), torch.cos(angles)], dim=-1).flatten(-2)
+
+
+class SinusoidLookup(nn.Module):
+    """``u -> Linear(sinusoid(u))`` evaluated through a linearly interpolated table over the range of ``u``.
+
+    The grid spans [min u, max u] of the values of the call (detached), with ``table_size`` nodes; the
+    interpolation error is below ``(grid step)^2 / 8`` times the second derivative of the function, i.e. below
+    1e-3 of its amplitude for the ranges met in FLAT (u up to about 50 with 512 nodes).
+    """
+
+    def __init__(self, sinusoid_dim: int, out_dim: int, table_size: int) -> None:
+        super().__init__()
+        if table_size < 2:
+            raise ValueError(f"embedding_table_size must be >= 2, got {table_size}")
+        self.sinusoid_dim = int(sinusoid_dim)
+        self.table_size = int(table_size)
+        self.linear = nn.Linear(self.sinusoid_dim, int(out_dim))
+        sinusoidal_embedding(torch.zeros(1), self.sinusoid_dim)  # validates the width at construction
+
+    def direct(self, u: torch.Tensor) -> torch.Tensor:
+        """The exact function ``Linear(sinusoid(u))`` (materialises ``u.shape + (sinusoid_dim,)``: reference only)."""
+        return self.linear(sinusoidal_embedding(u, self.sinusoid_dim))
+
+    def _table(self, u: torch.Tensor) -> tuple[torch.Tensor, float, float]:
+        """Table rows packed with their forward differences, the grid origin and step covering the values of u."""
+        if u.numel() == 0:
+            raise ValueError("cannot embed an empty tensor")
+        with torch.no_grad():
+            lo, hi = float(u.min()), float(u.max())
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise ValueError("embedding input contains NaN or infinite values")
+        step = max(hi - lo, 1e-6) / (self.table_size - 1)
+        grid = lo + step * torch.arange(self.table_size, device=u.device, dtype=u.dtype)
+        rows = self.direct(grid)
+        slopes = torch.cat([rows[1:] - rows[:-1], torch.zeros_like(rows[:1])], dim=0)
+        return torch.cat([rows, slopes], dim=1), lo, step
+
+    def _interpolate(self, packed: torch.Tensor, u: torch.Tensor, lo: float, step: float) -> torch.Tensor:
+        """Interpolated rows for the (any shape) values ``u``: ``row[a] + w * (row[a+1] - row[a])``."""
+        pos = (u - lo) / step
+        index = pos.detach().floor().clamp_(0, self.table_size - 2).long()
+        weight = (pos - index.to(pos.dtype)).unsqueeze(-1)
+        gathered = packed[index]
+        width = packed.shape[1] // 2
+        return torch.addcmul(gathered[..., :width], gathered[..., width:], weight)
+
+    def forward(self, u: torch.Tensor) -> torch.Tensor:
+        """``Linear(sinusoid(u))`` for every value of ``u``: shape ``u.shape + (out_dim,)``."""
+        packed, lo, step = self._table(u)
+        return self._interpolate(packed, u, lo, step)
+
+    def max_over(self, u: torch.Tensor) -> torch.Tensor:
+        """``max_k Linear(sinusoid(u[..., k]))`` per output channel: shape ``u.shape[:-1] + (out_dim,)``.
+
+        The maximum is a running maximum over the k slices of each chunk of rows; nothing of size
+        ``rows x k x out_dim`` is allocated.
+        """
+        if u.dim() < 1 or u.shape[-1] == 0:
+            raise ValueError(f"max_over needs a trailing non-empty k dimension, got shape {tuple(u.shape)}")
+        packed, lo, step = self._table(u)
+        flat = u.reshape(-1, u.shape[-1])
+        chunks = []
+        for start in range(0, flat.shape[0], _CHUNK_ROWS):
+            block = flat[start:start + _CHUNK_ROWS]
+            best = self._interpolate(packed, block[:, 0], lo, step)
+            for slot in range(1, block.shape[1]):
+                best = torch.maximum(best, self._interpolate(packed, block[:, slot], lo, step))
+            chunks.append(best)
+        out = torch.cat(chunks, dim=0) if len(chunks) > 1 else chunks[0]
+        return out.reshape(*u.shape[:-1], out.shape[-1])

@@ -1,0 +1,143 @@
+"""Decide whether a registration result can be trusted, against thresholds the user tunes per data set.
+
+A wrong transform accepted into a map (a false loop closure) does far more damage than a rejected right one, and
+fitness or RMSE values that are good on one sensor are poor on another, so every check here is a threshold the node
+exposes as a live parameter. The verdict always carries the reason, so that rejections can be explained and counted.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from flat_ros.registration.result import COVARIANCE_CAP, COVARIANCE_FLOOR, RegistrationResult
+from flat_ros.registration.validation import degeneracy
+
+#: Names of the checks, in the order they are evaluated (also the keys of the rejection counters).
+CHECKS = ("registration_failed", "min_inliers", "min_inlier_ratio", "max_rmse", "min_confidence", "min_fitness",
+          "max_icp_translation", "max_icp_rotation", "degenerate")
+
+
+@dataclass(frozen=True)
+class QualityThresholds:
+    """Acceptance thresholds; a zero (or, for the maxima, an infinite) value switches a check off.
+
+    ``min_fitness``, ``max_icp_translation`` and ``max_icp_rotation_deg`` only apply when the result was refined.
+    ``reject_degenerate`` refuses results whose inlier correspondences are collinear or coincide, which leave a
+    rotation unobserved whatever the inlier count says.
+    """
+
+    min_inliers: int = 10
+    min_inlier_ratio: float = 0.0
+    max_rmse: float = float("inf")
+    min_confidence: float = 0.0
+    min_fitness: float = 0.0
+    max_icp_translation: float = float("inf")
+    max_icp_rotation_deg: float = float("inf")
+    reject_degenerate: bool = True
+
+    def __post_init__(self) -> None:
+        if self.min_inliers < 0:
+            raise ValueError(f"min_inliers must be >= 0, got {self.min_inliers}")
+        for name in ("min_inlier_ratio", "min_confidence", "min_fitness"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} must lie in [0, 1], got {value}")
+        for name in ("max_rmse", "max_icp_translation", "max_icp_rotation_deg"):
+            value = getattr(self, name)
+            if np.isnan(value) or value <= 0:
+                raise ValueError(f"{name} must be positive (inf disables it), got {value}")
+
+
+@dataclass(frozen=True)
+class QualityReport:
+    """The verdict on one result and the figures it was based on (NaN-free: missing figures are reported as -1)."""
+
+    accepted: bool
+    reason: str
+    failed_checks: tuple[str, ...]
+    inliers: int
+    inlier_ratio: float
+    rmse: float
+    confidence: float
+    fitness: float
+    icp_translation: float
+    icp_rotation_deg: float
+    degeneracy: str
+
+    def as_dict(self) -> dict[str, object]:
+        """Plain values, for diagnostics and JSON."""
+        out = asdict(self)
+        out["failed_checks"] = list(self.failed_checks)
+        return out
+
+
+def inlier_degeneracy(result: RegistrationResult) -> str:
+    """'point' or 'line' when the inlier target points cannot fix a rotation, 'few' below 3 inliers, else ''."""
+    targets = result.correspondences.target[np.asarray(result.inlier_mask, dtype=bool)]
+    if len(targets) < 3:
+        return "few"
+    kind = degeneracy(np.asarray(targets, dtype=float))
+    return kind if kind in ("point", "line") else ""
+
+
+def assess(result: RegistrationResult, thresholds: QualityThresholds) -> QualityReport:
+    """Check ``result`` against every threshold and say which checks failed (all of them, not just the first)."""
+    refinement = result.refinement
+    rmse = float(result.inlier_rmse) if np.isfinite(result.inlier_rmse) else -1.0
+    fitness = float(refinement.fitness) if refinement is not None else -1.0
+    icp_t = float(refinement.translation_change) if refinement is not None else 0.0
+    icp_r = float(refinement.rotation_change_deg) if refinement is not None else 0.0
+    degenerate = inlier_degeneracy(result) if result.success else ""
+    failures: list[tuple[str, str]] = []
+    if not result.success:
+        failures.append(("registration_failed", result.reason or "registration failed"))
+    else:
+        t = thresholds
+        if result.inliers < t.min_inliers:
+            failures.append(("min_inliers", f"{result.inliers} inliers < {t.min_inliers}"))
+        if result.inlier_ratio < t.min_inlier_ratio:
+            failures.append(("min_inlier_ratio", f"inlier ratio {result.inlier_ratio:.3f} < {t.min_inlier_ratio}"))
+        if rmse < 0 or rmse > t.max_rmse:
+            failures.append(("max_rmse", f"inlier rmse {rmse:.4f} m > {t.max_rmse}" if rmse >= 0
+                             else "no inlier rmse"))
+        if result.confidence < t.min_confidence:
+            failures.append(("min_confidence", f"confidence {result.confidence:.3f} < {t.min_confidence}"))
+        if refinement is not None:
+            if fitness < t.min_fitness:
+                failures.append(("min_fitness", f"ICP fitness {fitness:.3f} < {t.min_fitness}"))
+            if icp_t > t.max_icp_translation:
+                failures.append(("max_icp_translation",
+                                 f"ICP moved the estimate {icp_t:.3f} m > {t.max_icp_translation}"))
+            if icp_r > t.max_icp_rotation_deg:
+                failures.append(("max_icp_rotation",
+                                 f"ICP turned the estimate {icp_r:.2f} deg > {t.max_icp_rotation_deg}"))
+        if t.reject_degenerate and degenerate:
+            failures.append(("degenerate", f"inlier correspondences are degenerate ({degenerate})"))
+    return QualityReport(accepted=not failures, reason="; ".join(msg for _, msg in failures) or "accepted",
+                         failed_checks=tuple(name for name, _ in failures), inliers=result.inliers,
+                         inlier_ratio=float(result.inlier_ratio), rmse=rmse, confidence=float(result.confidence),
+                         fitness=fitness, icp_translation=icp_t, icp_rotation_deg=icp_r, degeneracy=degenerate)
+
+
+def publishable_covariance(covariance: np.ndarray | None, accepted: bool) -> np.ndarray:
+    """A 6x6 covariance fit to publish: symmetric, finite, diagonal within [floor, cap]; the cap when rejected.
+
+    Consumers weight poses by this matrix, so a rejected or unusable estimate gets the largest finite value rather
+    than 0 or 1e308 (both of which break pose-graph optimisers).
+    """
+    cap = np.eye(6) * COVARIANCE_CAP
+    if covariance is None or not accepted:
+        return cap
+    cov = np.asarray(covariance, dtype=float)
+    if cov.shape != (6, 6) or not np.isfinite(cov).all():
+        return cap
+    cov = 0.5 * (cov + cov.T)
+    diag = np.clip(np.diag(cov), COVARIANCE_FLOOR, COVARIANCE_CAP)
+    # Scale the off-diagonal terms with the clipped diagonal so the matrix stays positive semi-definite.
+    old = np.sqrt(np.maximum(np.diag(cov), COVARIANCE_FLOOR))
+    corr = cov / np.outer(old, old)
+    np.fill_diagonal(corr, 1.0)
+    corr = np.clip(corr, -1.0, 1.0)
+    new = np.sqrt(diag)
+    return corr * np.outer(new, new)

@@ -1,0 +1,152 @@
+"""FLAT behind the common Registrar interface: validation, preprocessing, the network, robust estimation and
+optional ICP refinement, with per-stage timings and a result that is never NaN.
+"""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from flat_ros.config import load_config, resolve_weights
+from flat_ros.geometry.preprocess import preprocess_cloud
+from flat_ros.geometry.pyramid import Pyramid, build_pyramid
+from flat_ros.model.checkpoint import load_weights
+from flat_ros.model.flat import FLAT
+from flat_ros.registration.estimation import estimate_transform
+from flat_ros.registration.refine import refine
+from flat_ros.registration.result import Correspondences, RegistrationResult
+from flat_ros.registration.validation import InvalidCloudError, clean_cloud, degeneracy
+from flat_ros.utils.timing import StageTimer
+
+LOG = logging.getLogger(__name__)
+UNTRAINED_WARNING = "model is UNTRAINED (no weights loaded): its transforms are meaningless"
+REFINE_METHODS = ("none", "kiss_icp", "open3d")
+
+
+def select_device(device: str) -> torch.device:
+    """'auto' picks CUDA when available; 'cuda' without a GPU is an error rather than a silent fallback."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' requested but no CUDA device is available")
+    if device != "cpu" and not device.startswith("cuda"):
+        raise ValueError(f"unknown device '{device}' (auto, cpu, cuda)")
+    return torch.device(device)
+
+
+class FlatRegistrar:
+    """Register clouds with FLAT. Build from a preset name (``indoor``, ``outdoor``) or a YAML path."""
+
+    name = "flat"
+
+    def __init__(self, preset: str = "indoor", weights: str | Path | None = None, device: str = "auto",
+                 refine: str = "none", overrides: dict[str, Any] | None = None, seed: int = 0) -> None:
+        if refine not in REFINE_METHODS:
+            raise ValueError(f"unknown refinement '{refine}'; choose one of {', '.join(REFINE_METHODS)}")
+        self.cfg = load_config(preset, overrides)
+        self.refine_method = refine
+        self.seed = seed
+        self.torch_device = select_device(device)
+        self.device = str(self.torch_device)
+        self.model = FLAT(self.cfg)
+        path = resolve_weights(self.cfg, weights)
+        self.weights_path = path
+        self.weights_metadata: dict[str, Any] = {}
+        if path is not None:
+            self.weights_metadata = load_weights(path, self.model, self.cfg)
+        else:
+            LOG.warning("flat_ros: %s (preset %s)", UNTRAINED_WARNING, self.cfg["preset"])
+        self.model.to(self.torch_device).eval()
+
+    @property
+    def trained(self) -> bool:
+        """True when weights were loaded."""
+        return self.weights_path is not None
+
+    def _pyramid(self, points: np.ndarray) -> Pyramid:
+        pre = self.cfg["preprocessing"]
+        pyramid = build_pyramid(points, float(pre["voxel_size"]), int(pre["num_stages"]),
+                                float(pre["radius_factor"]), list(pre["neighbor_limits"]))
+        return pyramid.to(self.torch_device)
+
+    def _prepare(self, points: np.ndarray, name: str, warnings: list[str]) -> np.ndarray:
+        pre = self.cfg["preprocessing"]
+        crop = pre.get("range_crop")
+        cloud = preprocess_cloud(points, float(pre["voxel_size"]), None, tuple(crop) if crop else None,
+                                 seed=self.seed)
+        cap = pre.get("max_points")
+        if cap and cloud.shape[0] > int(cap):
+            warnings.append(f"{name} cloud has {cloud.shape[0]} points after voxelisation; capped at {cap}")
+            cloud = preprocess_cloud(cloud, float(pre["voxel_size"]), int(cap), None, seed=self.seed)
+        if cloud.shape[0] < int(pre["min_points"]):
+            raise InvalidCloudError("too_few_points", f"{name} cloud has {cloud.shape[0]} points after "
+                                    f"voxelisation at {pre['voxel_size']} m, at least {pre['min_points']} needed")
+        return cloud
+
+    def register(self, source: np.ndarray, target: np.ndarray,
+                 initial_guess: np.ndarray | None = None) -> RegistrationResult:
+        """Estimate T_target_source.
+
+        FLAT is global and ignores ``initial_guess`` unless the learned estimate fails and a refinement is
+        configured: ICP then starts from the guess (and the result says so in ``warnings``).
+        """
+        timer = StageTimer(self.torch_device)
+        warnings = [] if self.trained else [UNTRAINED_WARNING]
+        min_points = int(self.cfg["preprocessing"]["min_points"])
+        try:
+            with timer.stage("preprocessing"):
+                src = clean_cloud(source, "source", min_points)
+                tgt = clean_cloud(target, "target", min_points)
+                for label, cloud in (("source", src), ("target", tgt)):
+                    kind = degeneracy(cloud)
+                    if kind:
+                        raise InvalidCloudError("degenerate", f"{label} cloud is degenerate ({kind}): the "
+                                                "relative pose is not observable")
+                src_down = self._prepare(src, "source", warnings)
+                tgt_down = self._prepare(tgt, "target", warnings)
+                pyr_src = self._pyramid(src_down)
+                pyr_tgt = self._pyramid(tgt_down)
+        except InvalidCloudError as error:
+            result = RegistrationResult.failed(str(error), self.name, self.device, timer.seconds,
+                                               num_source_points=np.asarray(source).shape[0],
+                                               num_target_points=np.asarray(target).shape[0])
+            result.warnings = warnings
+            return result
+        with torch.inference_mode():
+            output = self.model(pyr_src, pyr_tgt, timer=timer)
+        corr = Correspondences(output.corr_source.double().cpu().numpy(), output.corr_target.double().cpu().numpy(),
+                               output.corr_scores.double().cpu().numpy())
+        patch = output.corr_patch.cpu().numpy()
+        with timer.stage("estimation"):
+            estimate = estimate_transform(corr, patch, self.cfg["estimation"], seed=self.seed)
+        if estimate is None and (initial_guess is None or self.refine_method == "none"):
+            result = RegistrationResult.failed(f"estimation failed: {len(corr)} correspondences, too few consistent",
+                                               self.name, self.device, timer.seconds, len(src), len(tgt))
+            result.warnings = warnings
+            return result
+        if estimate is None:
+            warnings.append("learned estimate failed; refined from the initial guess")
+            T_learned = np.asarray(initial_guess, dtype=float)
+            inlier_mask = np.zeros(len(corr), dtype=bool)
+            inlier_rmse = float("inf")
+        else:
+            T_learned, inlier_mask, inlier_rmse = estimate
+        T_final = T_learned
+        refinement = None
+        if self.refine_method != "none":
+            with timer.stage("refinement"):
+                refinement = refine(src, tgt, T_learned, self.refine_method, self.cfg["refinement"])
+            T_final = refinement.T_after
+        inliers = int(inlier_mask.sum())
+        confidence = float(inliers / max(len(corr), 1)) * min(1.0, inliers / 50.0)
+        result = RegistrationResult(
+            T_target_source=T_final, correspondences=corr, inlier_mask=inlier_mask, inlier_rmse=inlier_rmse,
+            timings=dict(timer.seconds), device=self.device, method=self.name, success=True,
+            confidence=confidence, T_learned=T_learned, refinement=refinement,
+            num_source_points=len(src), num_target_points=len(tgt), warnings=warnings)
+        if refinement is not None:
+            result.covariance = refinement.covariance
+        return result

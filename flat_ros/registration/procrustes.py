@@ -1,0 +1,66 @@
+"""Batched weighted Procrustes (Kabsch): the rigid T minimising sum_i w_i |R p_i + t - q_i|^2.
+
+Used by local-to-global registration (one hypothesis per patch pair, all solved in one batched SVD) and to refit
+RANSAC's estimate on its inliers. Solved in float64 whatever the input dtype, because the cross-covariance of
+nearby points loses digits in float32.
+
+Defined results where the problem is not: when the weights of a problem sum to (numerically) zero the transform is
+the identity; when the points are degenerate (collinear, coincident) the SVD still returns a proper rotation
+(reflections are always fixed), just not a unique one. Gradients are not supported through degenerate SVDs.
+"""
+from __future__ import annotations
+
+import torch
+
+#: Total weight below which a problem has no data and the identity is returned.
+MIN_TOTAL_WEIGHT = 1e-9
+
+
+def weighted_procrustes(source: torch.Tensor, target: torch.Tensor,
+                        weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Rigid transforms (B, 4, 4) mapping source (B, N, 3) onto target (B, N, 3) under weights (B, N) >= 0.
+
+    Unbatched input (N, 3) / (N,) gives a single (4, 4). ``weights=None`` weighs all points equally. Returned in
+    float64 on the input's device.
+    """
+    unbatched = source.ndim == 2
+    if unbatched:
+        source, target = source[None], target[None]
+        weights = None if weights is None else weights[None]
+    if source.ndim != 3 or source.shape[-1] != 3 or source.shape != target.shape:
+        raise ValueError("source and target must both have shape (B, N, 3) or (N, 3), got "
+                         f"{tuple(source.shape)} and {tuple(target.shape)}")
+    src = source.to(torch.float64)
+    tgt = target.to(torch.float64)
+    if weights is None:
+        w = torch.ones(src.shape[:2], dtype=torch.float64, device=src.device)
+    else:
+        if tuple(weights.shape) != tuple(src.shape[:2]):
+            raise ValueError(f"weights must have shape {tuple(src.shape[:2])}, got {tuple(weights.shape)}")
+        w = weights.to(torch.float64)
+    if not (torch.isfinite(src).all() and torch.isfinite(tgt).all() and torch.isfinite(w).all()):
+        raise ValueError("weighted_procrustes got NaN or infinite points or weights")
+    if (w < 0).any():
+        raise ValueError("weighted_procrustes needs non-negative weights")
+
+    total = w.sum(dim=1, keepdim=True)
+    has_data = total[:, 0] > MIN_TOTAL_WEIGHT
+    w = w / total.clamp(min=MIN_TOTAL_WEIGHT)
+    src_centre = (w[:, :, None] * src).sum(dim=1)
+    tgt_centre = (w[:, :, None] * tgt).sum(dim=1)
+    src_c = src - src_centre[:, None]
+    tgt_c = tgt - tgt_centre[:, None]
+    cross = torch.einsum("bn,bni,bnj->bij", w, src_c, tgt_c)
+    u, _, vh = torch.linalg.svd(cross)
+    v = vh.transpose(1, 2)
+    sign = torch.det(v @ u.transpose(1, 2))
+    fix = torch.diag_embed(torch.stack([torch.ones_like(sign), torch.ones_like(sign), sign], dim=1))
+    rotation = v @ fix @ u.transpose(1, 2)
+    translation = tgt_centre - torch.einsum("bij,bj->bi", rotation, src_centre)
+
+    transform = torch.eye(4, dtype=torch.float64, device=src.device).repeat(src.shape[0], 1, 1)
+    transform[:, :3, :3] = rotation
+    transform[:, :3, 3] = translation
+    identity = torch.eye(4, dtype=torch.float64, device=src.device).expand_as(transform)
+    transform = torch.where(has_data[:, None, None], transform, identity)
+    return transform[0] if unbatched else transform

@@ -1,0 +1,151 @@
+"""ICP refinement of a learned estimate, with a Gauss-Newton covariance for the published pose.
+
+Two back ends, chosen by name:
+
+* ``kiss_icp``: the kiss-icp package. The target is put into its voxel hash map and the source is aligned to it by
+  ``Registration.align_points_to_map`` (point-to-point ICP with a Geman-McClure kernel) starting from T_init. The
+  kernel scale is a third of the correspondence distance, KISS-ICP's own ratio between the two.
+* ``open3d``: open3d's point-to-plane ICP, or generalized ICP when ``open3d_variant`` is ``gicp``.
+
+Both work on the clouds voxel-downsampled at ``refinement.voxel_size`` and report, at the solution, open3d's
+fitness (fraction of source points with a target point within the correspondence distance) and inlier RMSE, how
+far the refinement moved the estimate, and a 6x6 covariance.
+
+Covariance: the inverse of the Gauss-Newton information H = J^T J / sigma^2 of the point-to-plane residuals
+r = n . (R p + t - q) over the correspondences at the solution, for a small motion applied on the left of the
+estimate (in the target frame) in ROS order x y z roll pitch yaw: the Jacobian row is [n, (R p + t) x n] and
+sigma^2 is the mean squared residual. The inverse is taken through the eigen decomposition with every eigenvalue
+of the covariance clipped to [COVARIANCE_FLOOR, COVARIANCE_CAP], so the result is symmetric positive definite, its
+diagonal lies within the same bounds, and directions the geometry cannot observe (along a plane, around a
+cylinder) come out large but finite. It is computed the same way for both back ends so they can be compared.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import open3d as o3d
+from kiss_icp.mapping import VoxelHashMap
+from kiss_icp.registration import Registration
+from scipy.spatial import cKDTree
+
+from flat_ros.geometry.transforms import (apply_transform, invert_transform, is_rigid, rotation_error_deg,
+                                          translation_error)
+from flat_ros.matching import config_value
+from flat_ros.registration.result import COVARIANCE_CAP, COVARIANCE_FLOOR, RefinementInfo
+from flat_ros.registration.validation import clean_cloud
+
+o3reg = o3d.pipelines.registration
+
+SECTION = "refinement"
+METHODS = ("kiss_icp", "open3d")
+OPEN3D_VARIANTS = ("point_to_plane", "gicp")
+#: Fewest points (after downsampling) a refinement accepts: normals need a few neighbours.
+MIN_POINTS = 10
+#: Normals are fitted within this many voxel sizes, to at most this many neighbours.
+NORMAL_RADIUS_VOXELS = 2.0
+NORMAL_MAX_NEIGHBOURS = 30
+#: Squared residuals are floored here before dividing by sigma^2 (noiseless synthetic data).
+_MIN_SIGMA_SQUARED = 1e-12
+
+
+def _downsample(points: np.ndarray, voxel_size: float, with_normals: bool) -> o3d.geometry.PointCloud:
+    """Voxel-downsampled open3d cloud, with normals when asked."""
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(voxel_size)
+    if with_normals:
+        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=NORMAL_RADIUS_VOXELS * voxel_size,
+                                                                    max_nn=NORMAL_MAX_NEIGHBOURS))
+    return cloud
+
+
+def gauss_newton_covariance(source: np.ndarray, target: np.ndarray, target_normals: np.ndarray,
+                            T: np.ndarray, max_distance: float) -> np.ndarray:
+    """6x6 pose covariance (x y z roll pitch yaw) of T from point-to-plane residuals (see the module docstring).
+
+    ``source`` (N, 3) is moved by ``T`` and paired with its nearest ``target`` point within ``max_distance``;
+    ``target_normals`` (M, 3) are the target's unit normals. No pairs at all gives COVARIANCE_CAP * I.
+    """
+    moved = apply_transform(T, source)
+    distance, index = cKDTree(target).query(moved, k=1, distance_upper_bound=max_distance)
+    paired = np.isfinite(distance)
+    moved, normals = moved[paired], target_normals[index[paired]]
+    residual = np.einsum("ij,ij->i", normals, moved - target[index[paired]])
+    jacobian = np.concatenate([normals, np.cross(moved, normals)], axis=1)
+    sigma_squared = max(float(np.mean(residual ** 2)) if residual.size else 0.0, _MIN_SIGMA_SQUARED)
+    information = jacobian.T @ jacobian / sigma_squared
+    eigenvalues, eigenvectors = np.linalg.eigh(information)
+    variances = np.clip(1.0 / np.maximum(eigenvalues, 1.0 / COVARIANCE_CAP), COVARIANCE_FLOOR, COVARIANCE_CAP)
+    covariance = (eigenvectors * variances) @ eigenvectors.T
+    return (covariance + covariance.T) / 2.0
+
+
+def _align_kiss_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, T_init: np.ndarray,
+                    cfg: dict[str, Any]) -> np.ndarray:
+    """KISS-ICP: target into a voxel hash map, source aligned to it from T_init."""
+    voxel_size = float(config_value(cfg, SECTION, "voxel_size"))
+    max_distance = float(config_value(cfg, SECTION, "max_correspondence_distance"))
+    target_points = np.asarray(target.points)
+    extent = float(np.linalg.norm(target_points - target_points.mean(axis=0), axis=1).max())
+    voxel_map = VoxelHashMap(voxel_size=voxel_size, max_distance=2.0 * extent + max_distance,
+                             max_points_per_voxel=int(config_value(cfg, SECTION, "kiss_max_points_per_voxel")))
+    voxel_map.add_points(target_points)
+    registration = Registration(max_num_iterations=int(config_value(cfg, SECTION, "max_iterations")),
+                                convergence_criterion=float(config_value(cfg, SECTION,
+                                                                         "kiss_convergence_criterion")))
+    return registration.align_points_to_map(np.asarray(source.points), voxel_map, T_init,
+                                            max_correspondance_distance=max_distance, kernel=max_distance / 3.0)
+
+
+def _align_open3d(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, T_init: np.ndarray,
+                  cfg: dict[str, Any]) -> np.ndarray:
+    """open3d point-to-plane ICP or GICP from T_init."""
+    variant = config_value(cfg, SECTION, "open3d_variant")
+    if variant not in OPEN3D_VARIANTS:
+        raise ValueError(f"refinement.open3d_variant must be one of {OPEN3D_VARIANTS}, got '{variant}'")
+    max_distance = float(config_value(cfg, SECTION, "max_correspondence_distance"))
+    criteria = o3reg.ICPConvergenceCriteria(max_iteration=int(config_value(cfg, SECTION, "max_iterations")))
+    if variant == "gicp":
+        result = o3reg.registration_generalized_icp(source, target, max_distance, T_init,
+                                                    o3reg.TransformationEstimationForGeneralizedICP(), criteria)
+    else:
+        result = o3reg.registration_icp(source, target, max_distance, T_init,
+                                        o3reg.TransformationEstimationPointToPlane(), criteria)
+    return np.asarray(result.transformation, dtype=np.float64)
+
+
+def refine(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, method: str,
+           cfg: dict[str, Any]) -> RefinementInfo:
+    """Refine T_target_source from ``T_init`` with ICP ``method`` ('kiss_icp' or 'open3d').
+
+    ``cfg`` is the preset's ``refinement`` section (keys ``max_correspondence_distance``, ``voxel_size``,
+    ``max_iterations``, ``open3d_variant``, ``kiss_max_points_per_voxel``, ``kiss_convergence_criterion``).
+    Raises ValueError for an unknown method, a non-rigid T_init or clouds with too few finite points.
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown refinement method '{method}'; choose one of {', '.join(METHODS)}")
+    T_before = np.asarray(T_init, dtype=np.float64)
+    if not is_rigid(T_before, tol=1e-4):
+        raise ValueError("T_init must be a finite 4x4 rigid transform")
+    voxel_size = float(config_value(cfg, SECTION, "voxel_size"))
+    max_distance = float(config_value(cfg, SECTION, "max_correspondence_distance"))
+    if not voxel_size > 0 or not max_distance > 0:
+        raise ValueError(f"refinement needs voxel_size > 0 and max_correspondence_distance > 0, got "
+                         f"{voxel_size} and {max_distance}")
+    source_down = _downsample(clean_cloud(source, "source", MIN_POINTS), voxel_size, with_normals=False)
+    target_down = _downsample(clean_cloud(target, "target", MIN_POINTS), voxel_size, with_normals=True)
+    for name, cloud in (("source", source_down), ("target", target_down)):
+        if len(cloud.points) < MIN_POINTS:
+            raise ValueError(f"{name} cloud has {len(cloud.points)} points after {voxel_size} m voxels, "
+                             f"refinement needs at least {MIN_POINTS}")
+    align = _align_kiss_icp if method == "kiss_icp" else _align_open3d
+    T_after = np.asarray(align(source_down, target_down, T_before, cfg), dtype=np.float64)
+    if not is_rigid(T_after, tol=1e-4):
+        raise ValueError(f"{method} refinement returned a non-rigid transform")
+    evaluation = o3reg.evaluate_registration(source_down, target_down, max_distance, T_after)
+    covariance = gauss_newton_covariance(np.asarray(source_down.points), np.asarray(target_down.points),
+                                         np.asarray(target_down.normals), T_after, max_distance)
+    delta = T_after @ invert_transform(T_before)
+    return RefinementInfo(method=method, T_before=T_before, T_after=T_after, fitness=float(evaluation.fitness),
+                          rmse=float(evaluation.inlier_rmse), covariance=covariance,
+                          translation_change=translation_error(T_after[:3, 3], T_before[:3, 3]),
+                          rotation_change_deg=rotation_error_deg(delta[:3, :3], np.eye(3)))

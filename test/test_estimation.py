@@ -1,0 +1,228 @@
+"""Transform estimation: weighted Procrustes, local-to-global registration, correspondence RANSAC, and ICP
+refinement with its Gauss-Newton covariance."""
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import pytest
+import torch
+
+from flat_ros.config import load_config
+from flat_ros.geometry.transforms import (apply_transform, axis_angle_to_matrix, make_transform, random_rotation,
+                                          rotation_error_deg, translation_error)
+from flat_ros.registration.lgr import local_to_global
+from flat_ros.registration.procrustes import weighted_procrustes
+from flat_ros.registration.ransac import ransac_correspondences
+from flat_ros.registration.refine import gauss_newton_covariance, refine
+from flat_ros.registration.result import COVARIANCE_CAP, COVARIANCE_FLOOR
+
+torch.set_num_threads(1)
+
+
+def _random_transform(rng: np.random.Generator) -> np.ndarray:
+    return make_transform(random_rotation(rng), rng.normal(scale=2.0, size=3))
+
+
+# --- weighted Procrustes ----------------------------------------------------------------------------------------
+
+def test_procrustes_is_exact_on_noiseless_data():
+    rng = np.random.default_rng(0)
+    transforms = np.stack([_random_transform(rng) for _ in range(4)])
+    source = rng.normal(size=(4, 30, 3))
+    target = np.einsum("bij,bnj->bni", transforms[:, :3, :3], source) + transforms[:, None, :3, 3]
+    weights = rng.uniform(0.1, 1.0, size=(4, 30))
+    estimate = weighted_procrustes(torch.tensor(source, dtype=torch.float32),
+                                   torch.tensor(target, dtype=torch.float32), torch.tensor(weights))
+    assert estimate.dtype == torch.float64 and estimate.shape == (4, 4, 4)
+    assert np.abs(estimate.numpy() - transforms).max() < 1e-4
+    single = weighted_procrustes(torch.tensor(source[0]), torch.tensor(target[0])).numpy()
+    assert np.abs(single - transforms[0]).max() < 1e-10
+
+
+def test_procrustes_zero_weights_ignore_points_and_all_zero_gives_identity():
+    rng = np.random.default_rng(1)
+    T = _random_transform(rng)
+    source = rng.normal(size=(20, 3))
+    target = apply_transform(T, source)
+    target[10:] = rng.normal(size=(10, 3))            # outliers with weight 0
+    weights = np.r_[np.ones(10), np.zeros(10)]
+    estimate = weighted_procrustes(torch.tensor(source), torch.tensor(target), torch.tensor(weights)).numpy()
+    assert np.abs(estimate - T).max() < 1e-10
+    nothing = weighted_procrustes(torch.tensor(source), torch.tensor(target), torch.zeros(20)).numpy()
+    assert np.array_equal(nothing, np.eye(4))
+
+
+def test_procrustes_never_returns_a_reflection():
+    rng = np.random.default_rng(2)
+    source = rng.normal(size=(8, 50, 3))
+    mirrored = source * np.array([1.0, 1.0, -1.0])    # best orthogonal fit is a reflection
+    estimate = weighted_procrustes(torch.tensor(source), torch.tensor(mirrored)).numpy()
+    assert np.allclose(np.linalg.det(estimate[:, :3, :3]), 1.0)
+    collinear = np.outer(np.arange(10.0), [1.0, 2.0, 3.0])
+    line = weighted_procrustes(torch.tensor(collinear), torch.tensor(collinear + 1.0)).numpy()
+    assert np.isfinite(line).all() and np.linalg.det(line[:3, :3]) == pytest.approx(1.0)
+
+
+def test_procrustes_rejects_bad_input():
+    with pytest.raises(ValueError, match="shape"):
+        weighted_procrustes(torch.zeros(5, 3), torch.zeros(4, 3))
+    with pytest.raises(ValueError, match="non-negative"):
+        weighted_procrustes(torch.zeros(5, 3), torch.zeros(5, 3), -torch.ones(5))
+    with pytest.raises(ValueError, match="NaN"):
+        weighted_procrustes(torch.full((5, 3), float("nan")), torch.zeros(5, 3))
+
+
+# --- local-to-global registration and RANSAC -------------------------------------------------------------------
+
+def _patch_correspondences(rng: np.random.Generator, T: np.ndarray, pairs: int = 40, per_pair: int = 12
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Half the patch pairs are right (small noise); the other half are wrong matches, each consistent with its
+    own random rigid motion (the adversarial case for per-patch hypotheses): 50% outliers overall."""
+    source, target, pair_index, inlier = [], [], [], []
+    for pair in range(pairs):
+        centre = rng.uniform(-3, 3, size=3)
+        src = centre + rng.normal(scale=0.15, size=(per_pair, 3))
+        good = pair % 2 == 0
+        motion = T if good else _random_transform(rng)
+        tgt = apply_transform(motion, src) + rng.normal(scale=0.005, size=(per_pair, 3))
+        source.append(src)
+        target.append(tgt)
+        pair_index.append(np.full(per_pair, pair))
+        inlier.append(np.full(per_pair, good))
+    scores = rng.uniform(0.2, 1.0, size=pairs * per_pair)
+    return (np.concatenate(source), np.concatenate(target), scores, np.concatenate(pair_index),
+            np.concatenate(inlier))
+
+
+def test_lgr_recovers_the_transform_with_half_outliers():
+    rng = np.random.default_rng(3)
+    T = _random_transform(rng)
+    source, target, scores, pair_index, truth = _patch_correspondences(rng, T)
+    assert truth.mean() == pytest.approx(0.5)
+    estimate, inliers = local_to_global(torch.tensor(source), torch.tensor(target), torch.tensor(scores),
+                                        torch.tensor(pair_index), acceptance_radius=0.05, rounds=5,
+                                        min_correspondences=3)
+    assert rotation_error_deg(estimate[:3, :3], T[:3, :3]) < 0.5
+    assert translation_error(estimate[:3, 3], T[:3, 3]) < 0.02
+    assert inliers.dtype == bool and inliers.shape == truth.shape
+    assert (inliers == truth).mean() > 0.97
+
+
+def test_lgr_without_patch_pairs_uses_all_correspondences_and_rejects_too_few():
+    rng = np.random.default_rng(4)
+    T = _random_transform(rng)
+    source = rng.normal(size=(10, 3))
+    estimate, inliers = local_to_global(source, apply_transform(T, source), np.ones(10), np.arange(10),
+                                        acceptance_radius=0.05, rounds=2, min_correspondences=3)
+    assert np.abs(estimate - T).max() < 1e-9 and inliers.all()
+    with pytest.raises(ValueError, match="at least 3"):
+        local_to_global(source[:2], source[:2], np.ones(2), np.zeros(2), 0.05, 2, 3)
+    with pytest.raises(ValueError, match="pair_index"):
+        local_to_global(source, source, np.ones(10), np.zeros(9), 0.05, 2, 3)
+
+
+def test_ransac_recovers_the_transform_with_half_outliers():
+    rng = np.random.default_rng(5)
+    T = _random_transform(rng)
+    source = rng.uniform(-2, 2, size=(400, 3))
+    target = apply_transform(T, source) + rng.normal(scale=0.005, size=(400, 3))
+    outlier = rng.permutation(400) < 200
+    target[outlier] = rng.uniform(-4, 4, size=(200, 3)) + T[:3, 3]
+    estimate, inliers = ransac_correspondences(source, target, distance=0.05, max_iterations=50000,
+                                               confidence=0.999, seed=0)
+    assert rotation_error_deg(estimate[:3, :3], T[:3, :3]) < 0.5
+    assert translation_error(estimate[:3, 3], T[:3, 3]) < 0.02
+    assert (inliers == ~outlier).mean() > 0.97
+    with pytest.raises(ValueError, match="at least 3"):
+        ransac_correspondences(source[:2], target[:2], 0.05, 100, 0.99)
+    with pytest.raises(ValueError, match="confidence"):
+        ransac_correspondences(source, target, 0.05, 100, 1.5)
+
+
+# --- ICP refinement and covariance ------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def refinement_cfg() -> dict:
+    return load_config("indoor")["refinement"]
+
+
+@pytest.fixture(scope="module")
+def room_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Two independent samplings of a furnished box room; the source is expressed in a moved sensor frame."""
+    o3d.utility.random.seed(0)
+    room = o3d.geometry.TriangleMesh.create_box(4.0, 3.0, 2.5)
+    table = o3d.geometry.TriangleMesh.create_box(0.8, 0.5, 1.0).translate((0.5, 0.4, 0.0))
+    shelf = o3d.geometry.TriangleMesh.create_box(0.4, 1.2, 0.6).translate((2.8, 1.5, 0.0))
+    mesh = room + table + shelf
+    target = np.asarray(mesh.sample_points_uniformly(6000).points)
+    scan = np.asarray(mesh.sample_points_uniformly(6000).points)
+    T = make_transform(axis_angle_to_matrix(np.array([0.3, -0.2, 0.5])), np.array([0.5, -0.3, 0.2]))
+    return apply_transform(np.linalg.inv(T), scan), target, T
+
+
+def _assert_valid_covariance(covariance: np.ndarray) -> None:
+    assert covariance.shape == (6, 6) and np.isfinite(covariance).all()
+    assert np.allclose(covariance, covariance.T)
+    assert np.linalg.eigvalsh(covariance).min() > 0
+    assert (np.diag(covariance) >= COVARIANCE_FLOOR * (1 - 1e-9)).all()
+    assert (np.diag(covariance) <= COVARIANCE_CAP * (1 + 1e-9)).all()
+
+
+@pytest.mark.parametrize("method, variant", [("kiss_icp", "point_to_plane"), ("open3d", "point_to_plane"),
+                                             ("open3d", "gicp")])
+def test_refine_converges_from_a_perturbed_start(room_pair, refinement_cfg, method, variant):
+    source, target, T = room_pair
+    perturbation = make_transform(axis_angle_to_matrix(np.radians(3.0) * np.array([0.6, 0.0, 0.8])),
+                                  np.array([0.04, -0.03, 0.02]))
+    start = perturbation @ T
+    info = refine(source, target, start, method, dict(refinement_cfg, open3d_variant=variant))
+    assert info.method == method and np.array_equal(info.T_before, start)
+    assert rotation_error_deg(info.T_after[:3, :3], T[:3, :3]) < 0.3
+    assert translation_error(info.T_after[:3, 3], T[:3, 3]) < 0.01
+    assert info.rotation_change_deg == pytest.approx(3.0, abs=0.3)
+    assert info.translation_change > 0.03
+    assert info.fitness > 0.9 and 0 < info.rmse < refinement_cfg["max_correspondence_distance"]
+    _assert_valid_covariance(info.covariance)
+
+
+@pytest.mark.parametrize("method", ["kiss_icp", "open3d"])
+def test_plane_covariance_is_large_along_unobservable_directions(refinement_cfg, method):
+    rng = np.random.default_rng(6)
+    source = np.c_[rng.uniform(-2, 2, size=(3000, 2)), np.zeros(3000)]
+    target = np.c_[rng.uniform(-2, 2, size=(3000, 2)), np.zeros(3000)]
+    info = refine(source, target, np.eye(4), method, refinement_cfg)
+    _assert_valid_covariance(info.covariance)
+    variances = np.diag(info.covariance)
+    unobservable, observable = variances[[0, 1, 5]], variances[[2, 3, 4]]   # x, y, yaw vs z, roll, pitch
+    assert (unobservable > 0.5 * COVARIANCE_CAP).all()
+    assert (observable < 1e-3).all()
+
+
+def test_covariance_matches_the_point_to_plane_variance():
+    """On a plane z = 0 with residual noise sigma, the z variance of N pairs is sigma^2 / N."""
+    rng = np.random.default_rng(7)
+    grid = np.stack(np.meshgrid(np.linspace(-1, 1, 41), np.linspace(-1, 1, 41)), axis=-1).reshape(-1, 2)
+    target = np.c_[grid, np.zeros(len(grid))]
+    normals = np.tile([0.0, 0.0, 1.0], (len(grid), 1))
+    source = np.c_[rng.uniform(-0.9, 0.9, size=(400, 2)), rng.normal(scale=0.03, size=400)]
+    covariance = gauss_newton_covariance(source, target, normals, np.eye(4), max_distance=0.2)
+    expected = np.mean(source[:, 2] ** 2) / 400
+    assert covariance[2, 2] == pytest.approx(expected, rel=0.1)
+    assert covariance[0, 0] == pytest.approx(COVARIANCE_CAP)
+    nothing = gauss_newton_covariance(source + 10.0, target, normals, np.eye(4), max_distance=0.2)
+    assert np.allclose(nothing, COVARIANCE_CAP * np.eye(6))
+
+
+def test_refine_rejects_bad_input(room_pair, refinement_cfg):
+    source, target, _ = room_pair
+    with pytest.raises(ValueError, match="unknown refinement method"):
+        refine(source, target, np.eye(4), "icp", refinement_cfg)
+    with pytest.raises(ValueError, match="rigid"):
+        refine(source, target, np.full((4, 4), np.nan), "open3d", refinement_cfg)
+    with pytest.raises(ValueError, match="finite points"):
+        refine(np.full((100, 3), np.nan), target, np.eye(4), "open3d", refinement_cfg)
+    with pytest.raises(ValueError, match="open3d_variant"):
+        refine(source, target, np.eye(4), "open3d", dict(refinement_cfg, open3d_variant="p2p"))
+    with pytest.raises(ValueError, match="max_iterations"):
+        refine(source, target, np.eye(4), "kiss_icp", {k: v for k, v in refinement_cfg.items()
+                                                       if k != "max_iterations"})
