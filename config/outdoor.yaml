@@ -28,15 +28,16 @@ transformer:
   sigma_a: 15.0                    # angle embedding scale (degrees)
   angle_k: 3                       # triplet neighbours in self-attention
   embedding_table_size: 512        # 1-D lookup table resolution for Linear(sinusoid(x))
+  embedding_dim: 32                # width of the geometric embeddings r (self and cross; a bottleneck, then W_P / W^R)
 cross_geometry:
   num_neighbors: 10                # k neighbours for the local covariance
   neighbor_radius: 14.4            # ball radius r (m)
   alpha_init: 1.0                  # weight of the normal term in the intra-cloud cost (learnable, > 0)
   sigma_rho_init: 0.2              # learnable distance-embedding scale (> 0)
   sigma_theta_init: 15.0           # learnable angle-embedding scale (degrees, > 0)
-  gw_epsilon: 0.005                # entropic regularisation of the Gromov-Wasserstein plan (relative to cost scale)
+  gw_epsilon: 0.002                # entropic regularisation of the Gromov-Wasserstein plan (relative to cost scale)
   gw_outer_iterations: 10
-  gw_sinkhorn_iterations: 50
+  gw_sinkhorn_iterations: 20
 coarse_matching:
   eta: 0.1                         # weight of the eigen-feature term in the coarse cost
   sinkhorn_iterations: 100

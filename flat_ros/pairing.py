@@ -140,6 +140,10 @@ class Ledger:
         if count:
             self.outcomes[role][outcome] += count
 
+    def total_settled(self) -> int:
+        """Inputs with a final outcome, over both roles."""
+        return sum(sum(c.values()) for c in self.outcomes.values())
+
     def snapshot(self, pending: dict[str, int]) -> Accounting:
         """Copy the counters together with the engine's pending counts."""
         return Accounting(dict(self.received), {r: dict(c) for r, c in self.outcomes.items()}, dict(pending))
@@ -168,11 +172,13 @@ def admit_points(points: np.ndarray, min_points: int, max_points: int,
 
 
 class ApproximateTimePairer:
-    """Pair each source with the target of nearest stamp, within a tolerance, one to one.
+    """Pair each source with the nearest waiting target within a tolerance, one to one, as soon as one exists.
 
-    Stamps of each stream must increase (the engine drops the rest before they get here), so a source is decided
-    as soon as a target at or after its stamp has been seen: no later target can be nearer. Waiting clouds sit in
-    bounded queues; when one is full the oldest waiting cloud is dropped (``queue_full``).
+    Stamps of each stream must increase (the engine drops the rest before they get here). A source with no target
+    within tolerance waits until a target at or after its stamp arrives (no later target can be nearer; it is then
+    dropped, ``no_partner``); targets older than a matched one, or too old for any waiting or future source, are
+    dropped the same way. Waiting clouds sit in bounded queues; when one is full its oldest cloud is dropped
+    (``queue_full``).
     """
 
     def __init__(self, tolerance_s: float, queue_size: int) -> None:
@@ -211,23 +217,22 @@ class ApproximateTimePairer:
         pairs = []
         while sources:
             src = sources[0]
-            newest_target = self.latest[TARGET]
-            if not targets:
-                if newest_target is not None and newest_target > src.stamp_ns + self._tolerance_ns:
-                    drops.append((sources.popleft(), NO_PARTNER))
+            if targets:
+                gaps = [abs(t.stamp_ns - src.stamp_ns) for t in targets]
+                best = int(np.argmin(gaps))
+                if gaps[best] <= self._tolerance_ns:
+                    sources.popleft()
+                    for _ in range(best):
+                        drops.append((targets.popleft(), NO_PARTNER))
+                    pairs.append((src, targets.popleft()))
                     continue
-                break
-            if targets[-1].stamp_ns < src.stamp_ns:
-                break  # a nearer target may still come
-            gaps = [abs(t.stamp_ns - src.stamp_ns) for t in targets]
-            best = int(np.argmin(gaps))
-            sources.popleft()
-            if gaps[best] > self._tolerance_ns:
-                drops.append((src, NO_PARTNER))
-                continue
-            for _ in range(best):
-                drops.append((targets.popleft(), NO_PARTNER))
-            pairs.append((src, targets.popleft()))
+                decided = targets[-1].stamp_ns >= src.stamp_ns
+            else:
+                newest = self.latest[TARGET]
+                decided = newest is not None and newest > src.stamp_ns + self._tolerance_ns
+            if not decided:
+                break  # a target within tolerance may still come
+            drops.append((sources.popleft(), NO_PARTNER))
         return pairs
 
     def _prune_targets(self, drops: list[tuple[StampedCloud, str]]) -> None:
@@ -453,19 +458,20 @@ class PairingEngine:
         return world_T_scan
 
     def reset(self) -> int:
-        """Drop everything waiting (reason ``reset``) and restart the streams and the odometry; return the count."""
+        """Drop everything waiting (reason ``reset``) and restart the streams and the odometry.
+
+        Returns how many inputs the reset settled (the dropped ones and a latest target it retired).
+        """
         with self._lock:
-            dropped = 0
+            before = self._ledger.total_settled()
             for cloud in self._pairer.clear():
                 self._ledger.settle(cloud.role, RESET)
-                dropped += 1
             while self._jobs:
                 self._discard(self._jobs.popleft(), RESET)
-                dropped += 1
             self._retire_shared()
             self._last_stamp.clear()
             self._seq = _Sequential()
-            return dropped
+            return self._ledger.total_settled() - before
 
     # ---- reporting ------------------------------------------------------------------------------------------
     def _pending(self) -> dict[str, int]:

@@ -185,6 +185,19 @@ def test_refine_converges_from_a_perturbed_start(room_pair, refinement_cfg, meth
     _assert_valid_covariance(info.covariance)
 
 
+def test_refine_accepts_a_nearly_rigid_start(room_pair, refinement_cfg):
+    """Ground-truth files hold rotations orthonormal to ~5e-4 only; KISS-ICP aborts the process on those unless
+    the rotation is re-orthonormalised first."""
+    source, target, T = room_pair
+    start = T.copy()
+    start[:3, :3] *= 1.0 + 3e-4
+    info = refine(source, target, start, "kiss_icp", refinement_cfg)
+    assert np.array_equal(info.T_before, start)
+    assert rotation_error_deg(info.T_after[:3, :3], T[:3, :3]) < 0.3
+    with pytest.raises(ValueError, match="rigid"):
+        refine(source, target, np.diag([1.0, 1.0, 1.01, 1.0]), "kiss_icp", refinement_cfg)
+
+
 @pytest.mark.parametrize("method", ["kiss_icp", "open3d"])
 def test_plane_covariance_is_large_along_unobservable_directions(refinement_cfg, method):
     rng = np.random.default_rng(6)

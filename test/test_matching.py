@@ -83,6 +83,31 @@ def test_sinkhorn_gradients_reach_scores_and_dustbin():
     assert sinkhorn.dustbin.grad is not None and sinkhorn.dustbin.grad.abs() > 0
 
 
+def test_scaling_iterations_agree_with_the_log_domain_in_values_and_gradients():
+    torch.manual_seed(7)
+    rows = torch.rand(2, 12) > 0.2
+    cols = torch.rand(2, 15) > 0.2
+    results = {}
+    for method in ("auto", "log"):
+        scores = (torch.randn(2, 12, 15, generator=torch.Generator().manual_seed(8)) * 4).requires_grad_()
+        dustbin = torch.tensor(0.5, requires_grad=True)
+        out = log_optimal_transport(scores, dustbin, 100, rows, cols, method=method)
+        (out.exp()[:, :-1, :-1] * torch.linspace(0, 1, 15)).sum().backward()
+        results[method] = (out.detach(), scores.grad, dustbin.grad)
+    for fast, exact in zip(results["auto"], results["log"]):
+        assert torch.allclose(fast.exp() if fast.ndim == 3 else fast, exact.exp() if exact.ndim == 3 else exact,
+                              atol=1e-4)
+
+
+def test_large_score_ranges_fall_back_to_the_log_domain():
+    torch.manual_seed(9)
+    scores = torch.randn(2, 8, 10) * 60     # range far beyond what the scaling iterations tolerate
+    assignment = log_optimal_transport(scores, torch.tensor(0.0), 2000)  # sharp problems converge slowly
+    assert torch.isfinite(assignment).all()
+    assert torch.allclose(assignment.exp().sum(dim=1)[:, :-1], torch.ones(2, 10), atol=1e-4)
+    assert torch.allclose(assignment.exp().sum(dim=2)[:, :-1], torch.ones(2, 8), atol=1e-3)
+
+
 def test_sinkhorn_empty_problem_and_bad_input():
     none_valid = log_optimal_transport(torch.zeros(1, 3, 3), torch.tensor(0.0), 10,
                                        torch.zeros(1, 3, dtype=torch.bool), torch.zeros(1, 3, dtype=torch.bool))

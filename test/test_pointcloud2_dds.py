@@ -74,8 +74,9 @@ def test_organised_big_endian_padded_cloud_arrives_intact(ros_context):
     from std_msgs.msg import Header
 
     height, width = 4, 64
-    records = np.zeros(height * width, dtype={"names": ["x", "y", "z", "range"], "formats": [">f8", ">f8", ">f8", ">u4"],
-                                              "offsets": [0, 8, 16, 28], "itemsize": 40})
+    layout = {"names": ["x", "y", "z", "range"], "formats": [">f8", ">f8", ">f8", ">u4"], "offsets": [0, 8, 16, 28],
+              "itemsize": 40}  # 4 bytes of padding between z and range, 8 after range
+    records = np.zeros(height * width, dtype=layout)
     grid = np.arange(height * width, dtype=np.float64)
     records["x"], records["y"], records["z"], records["range"] = grid, -grid, 0.5 * grid, grid.astype(np.uint32) * 3
     records["x"][::7] = np.inf

@@ -94,7 +94,7 @@ def test_missing_coordinate(missing):
 def test_overlapping_and_duplicate_fields():
     with pytest.raises(ValueError, match="fields 'y' and 'intensity' overlap"):
         read_points(with_fields(*XYZ, ("intensity", 6, 7, 1)))
-    with pytest.raises(ValueError, match="'x' appears twice"):
+    with pytest.raises(ValueError, match="\\['x'\\] appear twice"):
         read_points(with_fields(*XYZ, ("x", 12, 7, 1)))
 
 
@@ -103,12 +103,12 @@ def test_no_fields_bad_names_and_bad_numbers():
         read_points(with_fields())
     with pytest.raises(ValueError, match="non-empty string"):
         read_points(with_fields(*XYZ, ("", 12, 7, 1)))
-    with pytest.raises(ValueError, match="offset must be a non-negative integer, got -4"):
+    with pytest.raises(ValueError, match="offset must be a uint32 .* got -4"):
         read_points(with_fields(*XYZ, ("intensity", -4, 7, 1)))
     for attribute, value in (("width", 2.5), ("height", None), ("point_step", -16), ("row_step", True)):
         cloud = valid_cloud()
         setattr(cloud, attribute, value)
-        with pytest.raises(ValueError, match=f"{attribute} must be a non-negative integer"):
+        with pytest.raises(ValueError, match=f"{attribute} must be a uint32"):
             read_points(cloud)
 
 
@@ -155,7 +155,7 @@ def test_create_cloud_rejects_bad_header_arguments():
 def corrupted_clouds(draw):
     """A valid cloud with random header numbers, field entries and data length."""
     cloud = valid_cloud(draw(st.integers(0, 5)))
-    numbers = st.one_of(st.integers(-3, 70), st.integers(2**31, 2**33))
+    numbers = st.one_of(st.integers(-3, 70), st.integers(2**31 - 2, 2**33), st.integers(2**60, 2**70))
     for attribute in draw(st.sets(st.sampled_from(("height", "width", "point_step", "row_step")))):
         setattr(cloud, attribute, draw(numbers))
     fields = list(cloud.fields)

@@ -69,7 +69,7 @@ def values_for(datatype: int, shape: tuple[int, ...], allow_nonfinite: bool):
 
 @st.composite
 def raw_clouds(draw, coordinate_types=(7, 8)):
-    """A random layout with values, packed by ``struct``: (fields spec, values, height, width, point_step, big, data)."""
+    """A random layout with values, packed by ``struct``: (fields, values, height, width, point_step, big, data)."""
     height = draw(st.integers(1, 3))
     width = draw(st.integers(0, 6))
     n = height * width

@@ -15,7 +15,12 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from flat_ros.bags.reader import BagReader, stamp_to_ns
+from flat_ros.evaluation.metrics import GT_RIGIDITY_TOLERANCE
 from flat_ros.geometry.transforms import invert_transform, is_rigid
+
+#: How far from orthonormal a pose's rotation may be: published ground truth is often orthonormal to only ~1e-3
+#: (3DMatch's gt.log); such rotations are accepted and re-orthonormalised where quaternions are formed.
+RIGID_TOLERANCE = GT_RIGIDITY_TOLERANCE
 
 POSE_TYPES = ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped",
               "nav_msgs/msg/Odometry", "geometry_msgs/msg/TransformStamped", "tf2_msgs/msg/TFMessage")
@@ -40,7 +45,7 @@ class Trajectory:
             raise ValueError(f"{self.source}: the trajectory has no poses")
         if np.any(np.diff(self.stamps_ns) <= 0):
             raise ValueError(f"{self.source}: pose stamps must be strictly increasing")
-        bad = [i for i, T in enumerate(self.poses) if not is_rigid(T, tol=1e-4)]
+        bad = [i for i, T in enumerate(self.poses) if not is_rigid(T, tol=RIGID_TOLERANCE)]
         if bad:
             raise ValueError(f"{self.source}: {len(bad)} poses are not rigid transforms (first at index {bad[0]})")
 
@@ -51,7 +56,7 @@ class Trajectory:
 
     def with_extrinsic(self, body_T_sensor: np.ndarray) -> "Trajectory":
         """The same trajectory moved from the body onto a sensor mounted at ``body_T_sensor``."""
-        if not is_rigid(body_T_sensor, tol=1e-4):
+        if not is_rigid(body_T_sensor, tol=RIGID_TOLERANCE):
             raise ValueError("the extrinsic must be a 4x4 rigid transform")
         return Trajectory(self.stamps_ns, self.poses @ body_T_sensor, self.source, self.pseudo)
 
@@ -205,7 +210,7 @@ def parse_extrinsic(values: Sequence[float]) -> np.ndarray:
         T[:3, 3] = values[:3]
     else:
         raise ValueError(f"an extrinsic takes 16, 12 or 7 numbers, got {values.size}")
-    if not is_rigid(T, tol=1e-4):
+    if not is_rigid(T, tol=RIGID_TOLERANCE):
         raise ValueError("the extrinsic is not a rigid transform")
     return T
 

@@ -12,6 +12,7 @@ import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 from scipy.spatial.transform import Rotation
 
+from flat_ros.bags.ground_truth import RIGID_TOLERANCE
 from flat_ros.bags.reader import POINTCLOUD2, default_typestore
 from flat_ros.geometry.transforms import is_rigid
 from flat_ros.io.pointcloud2 import create_cloud
@@ -112,9 +113,10 @@ class BagWriter:
         self.write(topic, POINTCLOUD2, stamp_ns, message)
 
     def pose(self, T: np.ndarray) -> Any:
-        """A geometry_msgs/Pose from a 4x4 rigid transform (rejects anything else)."""
+        """A geometry_msgs/Pose from a 4x4 rigid transform (nearly orthonormal rotations are re-orthonormalised;
+        anything else is rejected)."""
         T = np.asarray(T, dtype=float)
-        if not is_rigid(T, tol=1e-4):
+        if not is_rigid(T, tol=RIGID_TOLERANCE):
             raise ValueError("a pose must be a finite 4x4 rigid transform")
         qx, qy, qz, qw = Rotation.from_matrix(T[:3, :3]).as_quat()
         point = self.types["geometry_msgs/msg/Point"](x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3]))

@@ -11,7 +11,8 @@ from typing import Any
 
 from flat_ros.bags.ground_truth import GroundTruthSpec, parse_extrinsic
 from flat_ros.bags.pair_policies import POLICIES
-from flat_ros.evaluation.bag_eval import EvalInputs, SuccessCriteria, evaluate_bag, load_inputs, make_pairs
+from flat_ros.evaluation.bag_eval import EvalInputs, evaluate_bag, load_inputs, make_pairs, protocol_for_preset
+from flat_ros.evaluation.metrics import BenchmarkProtocol
 from flat_ros.registration.factory import METHODS, build_registrar
 from flat_ros.registration.result import Registrar
 
@@ -43,7 +44,7 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def add_registrar_arguments(parser: argparse.ArgumentParser) -> None:
-    """Method, preset, weights and the success bounds."""
+    """Method, preset, weights and the success criterion."""
     parser.add_argument("--method", default="flat", choices=METHODS)
     parser.add_argument("--preset", default="outdoor", help="indoor | outdoor | path to a preset YAML")
     parser.add_argument("--weights", default=None, help="weights file (default: the preset's shipped weights)")
@@ -51,9 +52,9 @@ def add_registrar_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--refine", default="none", choices=("none", "kiss_icp", "open3d"))
     parser.add_argument("--voxel-size", type=float, default=None, help="fpfh_ransac voxel (m; default by preset)")
     parser.add_argument("--max-rre", type=float, default=None,
-                        help="success bound on rotation error, degrees (default 15 indoor, 5 LiDAR)")
-    parser.add_argument("--max-rte", type=float, default=None,
-                        help="success bound on translation error, metres (default 0.3 indoor, 2 LiDAR)")
+                        help="success bound on rotation error, degrees (default: the preset's protocol: "
+                             "indoor 3DMatch RMSE < 0.2 m, LiDAR KITTI RRE < 5 deg and RTE < 2 m)")
+    parser.add_argument("--max-rte", type=float, default=None, help="success bound on translation error, metres")
     parser.add_argument("--overlap-radius", type=float, default=None,
                         help="distance (m) under which a point counts as overlapping (default 0.0375 indoor, 0.5 LiDAR)")
 
@@ -110,11 +111,9 @@ def registrar_from_args(args: argparse.Namespace) -> Registrar:
                            refine=args.refine, **options)
 
 
-def criteria_from_args(args: argparse.Namespace) -> SuccessCriteria:
-    """Success bounds: the preset's, with any explicit override."""
-    default = SuccessCriteria.for_preset(args.preset)
-    return SuccessCriteria(args.max_rre if args.max_rre is not None else default.max_rre_deg,
-                           args.max_rte if args.max_rte is not None else default.max_rte_m)
+def protocol_from_args(args: argparse.Namespace) -> BenchmarkProtocol:
+    """The success criterion: the preset's protocol, with any explicit bound."""
+    return protocol_for_preset(args.preset, args.max_rre, args.max_rte)
 
 
 def overlap_radius_from_args(args: argparse.Namespace) -> float:
@@ -123,7 +122,7 @@ def overlap_radius_from_args(args: argparse.Namespace) -> float:
         if args.overlap_radius <= 0:
             raise ValueError(f"--overlap-radius must be positive, got {args.overlap_radius}")
         return args.overlap_radius
-    return 0.0375 if SuccessCriteria.for_preset(args.preset).max_rte_m < 1.0 else 0.5
+    return 0.5 if protocol_for_preset(args.preset).name == "kitti" else 0.0375
 
 
 def print_skips(inputs: EvalInputs) -> None:
@@ -144,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
     pairs = make_pairs(inputs, args.policy, args.sync_tolerance, k=args.k, keyframe_distance=args.keyframe_distance,
                        loop_radius=args.loop_radius, loop_min_gap_s=args.loop_min_gap,
                        loop_max_per_source=args.loop_max_per_source)
-    summary = evaluate_bag(inputs, pairs, registrar_from_args(args), criteria_from_args(args), args.out,
+    summary = evaluate_bag(inputs, pairs, registrar_from_args(args), protocol_from_args(args), args.out,
                            overlap_radius_from_args(args), args.out_storage, progress=not args.no_progress)
     print(format_summary(summary))
     return 0
@@ -155,11 +154,10 @@ def format_summary(summary: dict[str, Any]) -> str:
     recall = summary["registration_recall"]
     lines = [f"ground truth: {summary['ground_truth']}",
              f"{summary['pairs']} pairs, {summary['registered']} registered, {summary['correct']} correct: "
-             f"registration recall {100 * recall:.1f}% (RRE <= {summary['criteria']['max_rre_deg']:g} deg, "
-             f"RTE <= {summary['criteria']['max_rte_m']:g} m)"]
+             f"registration recall {100 * recall:.1f}% ({summary['protocol']['name']} protocol)"]
     if summary["rre_deg"]:
         lines.append(f"correct pairs: RRE mean {summary['rre_deg']['mean']:.3f} deg, "
-                     f"RTE mean {summary['rte_m']['mean']:.3f} m")
+                     f"RTE mean {summary['rte_m']['mean']:.3f} m, RMSE mean {summary['rmse_m']['mean']:.3f} m")
     seconds = summary["seconds_per_pair"]
     lines.append(f"time per pair: median {seconds['median']:.3f} s, p95 {seconds['p95']:.3f} s")
     for row in summary["recall_by_distance"]:

@@ -311,7 +311,8 @@ class LoopRoute:
 
     def frame_at(self, s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """Road centre (..., 2) and heading (...) in radians at arc length(s) ``s``."""
-        s = np.mod(np.asarray(s, dtype=float), self.length)
+        s_in = np.asarray(s, dtype=float)
+        s = np.atleast_1d(np.mod(s_in, self.length)).ravel()
         xy = np.zeros(s.shape + (2,))
         heading = np.zeros(s.shape)
         start = np.array([-self.l1 / 2, -(self.l2 / 2 + self.rc)])
@@ -332,13 +333,13 @@ class LoopRoute:
                 h_end = h0 + np.pi / 2
                 end = centre + self.rc * np.array([np.sin(h_end), -np.cos(h_end)])
             start, h0, u0 = end, h_end, u0 + seg
-        return xy, heading
+        return xy.reshape(s_in.shape + (2,)), heading.reshape(s_in.shape)
 
-    def offset_point(self, s: float, lateral: float) -> tuple[np.ndarray, float]:
-        """The point ``lateral`` metres to the left of the road centre at ``s``, and the heading there."""
-        xy, heading = self.frame_at(np.array([s]))
-        left = np.array([-np.sin(heading[0]), np.cos(heading[0])])
-        return xy[0] + lateral * left, float(heading[0])
+    def offset_point(self, s: np.ndarray | float, lateral: float) -> tuple[np.ndarray, np.ndarray]:
+        """The point(s) ``lateral`` metres to the left of the road centre at ``s``, and the heading there."""
+        xy, heading = self.frame_at(s)
+        left = np.stack([-np.sin(heading), np.cos(heading)], axis=-1)
+        return xy + lateral * left, heading
 
     def straights(self) -> list[tuple[float, float]]:
         """(start, end) arc lengths of the four straight segments."""
@@ -457,14 +458,13 @@ def street_loop(rng: np.random.Generator, loop_length: float | None = None) -> S
     _ground(builder, terrain, -extent - margin, extent + margin, rng)
 
     # Kerbs along both road edges, as short chord boxes that follow the curves.
-    step = 3.0
-    for s in np.arange(0.0, route.length, step):
-        for side in (-1.0, 1.0):
-            p0, h = route.offset_point(s, side * road_half)
-            p1, _ = route.offset_point(s + step, side * road_half)
-            mid = (p0 + p1) / 2
-            builder.box((float(np.linalg.norm(p1 - p0)) + 0.05, 0.3, 0.3),
-                        np.array([*mid, float(terrain.height(mid)) + 0.0]), h, solid=False)
+    stations = np.arange(0.0, route.length, 3.0)
+    for side in (-1.0, 1.0):
+        p0, headings = route.offset_point(stations, side * road_half)
+        p1, _ = route.offset_point(np.append(stations[1:], route.length), side * road_half)
+        mids = (p0 + p1) / 2
+        for a, b, mid, h, z in zip(p0, p1, mids, headings, terrain.height(mids)):
+            builder.box((float(np.linalg.norm(b - a)) + 0.05, 0.3, 0.3), np.array([*mid, z]), float(h), solid=False)
 
     inner_room = min(route.l2 / 2 + rc, route.l1 / 2 + rc) - road_half - sidewalk
     for s0, s1 in route.straights():

@@ -149,9 +149,10 @@ class SpinningLidar:
         R, origin = world_T_sensor[:3, :3], world_T_sensor[:3, 3]
         world_dirs = self._directions @ R.T
         distance, normals = cast(raycaster, origin, world_dirs)
-        keep = np.isfinite(distance) & ~self._ego_blocked
-        keep &= _incidence_cosine(world_dirs, normals) > self.grazing_cosine
-        keep &= rng.random(len(distance)) >= self.dropout
-        measured = distance[keep] + rng.normal(0.0, self.range_noise, int(keep.sum()))
+        keep = np.isfinite(distance) & ~self._ego_blocked & (rng.random(len(distance)) >= self.dropout)
+        index = np.flatnonzero(keep)
+        # Unit directions: the incidence cosine is a plain dot product.
+        index = index[np.abs(np.einsum("ij,ij->i", world_dirs[index], normals[index])) > self.grazing_cosine]
+        measured = distance[index] + rng.normal(0.0, self.range_noise, len(index))
         in_range = (measured > self.min_range) & (measured < self.max_range)
-        return (self._directions[keep][in_range] * measured[in_range, None]).astype(np.float32)
+        return (self._directions[index[in_range]] * measured[in_range, None]).astype(np.float32)

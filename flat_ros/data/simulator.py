@@ -8,6 +8,7 @@ overlap lands near a target drawn uniformly from the requested range, so pairs s
 from __future__ import annotations
 
 import json
+from functools import lru_cache
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -69,14 +70,36 @@ def _check_overlap_range(overlap_range: tuple[float, float]) -> tuple[float, flo
 
 @dataclass
 class _Candidate:
+    """A rendered second view: the cloud returned, the cloud overlap is measured on, and the ground truth."""
+
     cloud: np.ndarray
+    overlap_cloud: np.ndarray
     T_target_source: np.ndarray
-    overlap: float
     parameter: float
+    overlap: float = 0.0
 
 
-def _search_overlap(render: Callable[[float], _Candidate | None], bounds: tuple[float, float], goal: float,
-                    overlap_range: tuple[float, float], iterations: int = 7) -> _Candidate | None:
+class _OverlapMeter:
+    """Overlap of candidate views with a fixed source cloud.
+
+    A quick estimate on a fixed random subset of the source steers the search; the exact value, over every source
+    point, is computed only for candidates whose estimate is near the requested range, and it alone decides.
+    """
+
+    def __init__(self, source: np.ndarray, radius: float, rng: np.random.Generator, sample: int = 4000) -> None:
+        self.source = source
+        self.radius = radius
+        self.subset = source if len(source) <= sample else source[rng.choice(len(source), sample, replace=False)]
+
+    def estimate(self, candidate: _Candidate) -> float:
+        return overlap_ratio(self.subset, candidate.overlap_cloud, candidate.T_target_source, self.radius)
+
+    def exact(self, candidate: _Candidate) -> float:
+        return overlap_ratio(self.source, candidate.overlap_cloud, candidate.T_target_source, self.radius)
+
+
+def _search_overlap(render: Callable[[float], _Candidate | None], meter: _OverlapMeter, bounds: tuple[float, float],
+                    goal: float, overlap_range: tuple[float, float], iterations: int = 7) -> _Candidate | None:
     """Bisect a displacement parameter (overlap falls as it grows) until the overlap is near ``goal``.
 
     ``render`` returns None for an unusable viewpoint (treated as too little overlap). The first candidate within
@@ -84,17 +107,20 @@ def _search_overlap(render: Callable[[float], _Candidate | None], bounds: tuple[
     """
     lo_range, hi_range = overlap_range
     tolerance = max(0.03, (hi_range - lo_range) / 10)
+    margin = 0.05
     lo, hi = bounds
     best: _Candidate | None = None
     for _ in range(iterations):
         mid = (lo + hi) / 2
         candidate = render(mid)
-        overlap = candidate.overlap if candidate is not None else 0.0
-        if candidate is not None and lo_range <= overlap <= hi_range:
-            if best is None or abs(overlap - goal) < abs(best.overlap - goal):
-                best = candidate
-            if abs(overlap - goal) <= tolerance:
-                break
+        overlap = meter.estimate(candidate) if candidate is not None else 0.0
+        if candidate is not None and lo_range - margin <= overlap <= hi_range + margin:
+            overlap = candidate.overlap = meter.exact(candidate)
+            if lo_range <= overlap <= hi_range:
+                if best is None or abs(overlap - goal) < abs(best.overlap - goal):
+                    best = candidate
+                if abs(overlap - goal) <= tolerance:
+                    break
         if overlap > goal:
             lo = mid
         else:
@@ -168,10 +194,10 @@ def _indoor_pair(seed: int, overlap_range: tuple[float, float], frames: int, max
                 return None
             target_poses = sweep_b.poses(start, yaw + s * max_turn, frames)
             target = camera.fragment(raycaster, target_poses, noise_rng, INDOOR_VOXEL)
-            T = invert_transform(target_poses[0]) @ source_poses[0]
-            return _Candidate(target, T, overlap_ratio(source, target, T, radius), s)
+            return _Candidate(target, target, invert_transform(target_poses[0]) @ source_poses[0], s)
 
-        best = _search_overlap(render, (0.0, 1.0), goal, overlap_range)
+        meter = _OverlapMeter(source, radius, pose_rng)
+        best = _search_overlap(render, meter, (0.0, 1.0), goal, overlap_range)
         if best is not None:
             meta = {"seed": int(seed), "attempt": attempt, "goal_overlap": round(float(goal), 4),
                     "translation_m": round(float(np.linalg.norm(best.T_target_source[:3, 3])), 4),
@@ -183,6 +209,25 @@ def _indoor_pair(seed: int, overlap_range: tuple[float, float], frames: int, max
 
 
 # ---------------------------------------------------------------------------------------------------------- outdoor
+
+def _road_interval(scene: StreetScene, s0: float, sign: float, lateral_a: float, lateral_b: float,
+                   separation_range_m: tuple[float, float], step: float = 0.5) -> tuple[float, float] | None:
+    """Road distances d (from ``s0`` in direction ``sign``) whose straight-line sensor separation lies in range.
+
+    Around a corner the chord is shorter than the road distance, so the lower end is where the chord first reaches
+    the minimum and stays there; None when no distance up to half the loop qualifies.
+    """
+    lo, hi = separation_range_m
+    d = np.arange(0.0, min(hi, scene.route.length / 2) + step / 2, step)
+    a, _ = scene.route.offset_point(s0, lateral_a)
+    b, _ = scene.route.offset_point(s0 + sign * d, lateral_b)
+    chord = np.linalg.norm(b - a, axis=1)
+    short = np.flatnonzero(chord < lo)
+    start = int(short[-1]) + 1 if len(short) else 0
+    if start >= len(d) - 1:
+        return None
+    return float(d[start]), float(d[-1])
+
 
 def _outdoor_pair(seed: int, overlap_range: tuple[float, float], separation_range_m: tuple[float, float],
                   lidar: SpinningLidar, max_attempts: int) -> SimPair:
@@ -204,11 +249,14 @@ def _outdoor_pair(seed: int, overlap_range: tuple[float, float], separation_rang
         def render(d: float) -> _Candidate:
             world_T_target = scene.sensor_pose(s0 + sign * d, lateral_b)
             target = lidar.scan(raycaster, world_T_target, noise_rng)
-            T = invert_transform(world_T_target) @ world_T_source
-            overlap = overlap_ratio(source_voxels, grid_subsample(target, OUTDOOR_VOXEL), T, radius)
-            return _Candidate(target, T, overlap, d)
+            return _Candidate(target, grid_subsample(target, OUTDOOR_VOXEL),
+                              invert_transform(world_T_target) @ world_T_source, d)
 
-        best = _search_overlap(render, separation_range_m, goal, overlap_range)
+        road = _road_interval(scene, s0, sign, lateral_a, lateral_b, separation_range_m)
+        if road is None:
+            continue
+        meter = _OverlapMeter(source_voxels, radius, pose_rng)
+        best = _search_overlap(render, meter, road, goal, overlap_range)
         if best is not None:
             meta = {"seed": int(seed), "attempt": attempt, "goal_overlap": round(float(goal), 4),
                     "separation_m": round(float(np.linalg.norm(best.T_target_source[:3, 3])), 4),
@@ -218,6 +266,12 @@ def _outdoor_pair(seed: int, overlap_range: tuple[float, float], separation_rang
                            best.T_target_source, best.overlap, meta)
     raise RuntimeError(f"simulate_pair: outdoor seed {seed}: no pair with overlap in {overlap_range} within "
                        f"separations {separation_range_m} m after {max_attempts} attempts")
+
+
+@lru_cache(maxsize=1)
+def _default_lidar() -> SpinningLidar:
+    """The default LiDAR, built once per process (its ray table takes a while to set up)."""
+    return SpinningLidar()
 
 
 def simulate_pair(kind: str, seed: int, overlap_range: tuple[float, float] = (0.1, 0.9), *,
@@ -241,7 +295,7 @@ def simulate_pair(kind: str, seed: int, overlap_range: tuple[float, float] = (0.
     lo, hi = (float(v) for v in separation_range_m)
     if not 0.0 <= lo < hi:
         raise ValueError(f"simulate_pair: separation_range_m must satisfy 0 <= lo < hi, got {separation_range_m}")
-    return _outdoor_pair(seed, overlap_range, (lo, hi), lidar or SpinningLidar(), max_attempts)
+    return _outdoor_pair(seed, overlap_range, (lo, hi), lidar or _default_lidar(), max_attempts)
 
 
 def simulate_drive(seed: int, num_scans: int, spacing_m: float = 1.0, *, speed_mps: float = 10.0,
@@ -261,7 +315,7 @@ def simulate_drive(seed: int, num_scans: int, spacing_m: float = 1.0, *, speed_m
     length = loop_length_m if loop_length_m is not None else float(np.clip(distance / 1.1, 80.0, 400.0))
     scene: StreetScene = street_loop(scene_rng, length)
     raycaster = make_raycaster(scene.mesh)
-    lidar = lidar or SpinningLidar()
+    lidar = lidar or _default_lidar()
     start = pose_rng.uniform(0.0, scene.route.length)
     wobble_amplitude, wobble_period = pose_rng.uniform(0.0, 0.8), pose_rng.uniform(40.0, 120.0)
     scans, poses, stamps = [], [], []

@@ -11,7 +11,7 @@ import csv
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
@@ -27,7 +27,9 @@ from flat_ros.bags.ground_truth import GroundTruthSpec, Trajectory, load_ground_
 from flat_ros.bags.pair_policies import Pair, build_pairs, synchronized  # noqa: E402
 from flat_ros.bags.reader import BagReader, CloudSequence  # noqa: E402
 from flat_ros.bags.writer import BagWriter  # noqa: E402
-from flat_ros.geometry.transforms import apply_transform, rotation_error_deg, translation_error  # noqa: E402
+from flat_ros.evaluation.metrics import (BenchmarkProtocol, inlier_ratio, protocol_for_category,  # noqa: E402
+                                         registration_rmse, rre_deg, rte)
+from flat_ros.geometry.transforms import apply_transform  # noqa: E402
 from flat_ros.registration.result import Registrar, RegistrationResult  # noqa: E402
 
 DISTANCE_EDGES = (0.0, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, math.inf)
@@ -35,21 +37,19 @@ OVERLAP_EDGES = (0.0, 0.1, 0.3, 0.5, 0.7, 1.0)
 OVERLAP_SAMPLE = 5000
 
 
-@dataclass
-class SuccessCriteria:
-    """A registration is correct when both errors are within these bounds."""
-
-    max_rre_deg: float
-    max_rte_m: float
-
-    @classmethod
-    def for_preset(cls, preset: str) -> "SuccessCriteria":
-        """3DMatch-style bounds for indoor presets (15 deg, 0.3 m), KITTI's for LiDAR (5 deg, 2 m)."""
-        return cls(15.0, 0.3) if Path(preset).stem.startswith("indoor") else cls(5.0, 2.0)
-
-    def __post_init__(self) -> None:
-        if not (self.max_rre_deg > 0 and self.max_rte_m > 0):
-            raise ValueError(f"success bounds must be positive, got {self.max_rre_deg} deg / {self.max_rte_m} m")
+def protocol_for_preset(preset: str, max_rre_deg: float | None = None,
+                        max_rte_m: float | None = None) -> BenchmarkProtocol:
+    """The success criterion of a preset (indoor presets: 3DMatch's RMSE < 0.2 m; others: KITTI's RRE < 5 deg and
+    RTE < 2 m), with explicit bounds on RRE / RTE replacing or adding to it."""
+    protocol = protocol_for_category(Path(preset).stem)
+    if max_rre_deg is None and max_rte_m is None:
+        return protocol
+    for name, bound in (("max RRE", max_rre_deg), ("max RTE", max_rte_m)):
+        if bound is not None and not bound > 0:
+            raise ValueError(f"{name} must be positive, got {bound}")
+    return replace(protocol, name=f"{protocol.name}+custom",
+                   max_rre_deg=protocol.max_rre_deg if max_rre_deg is None else max_rre_deg,
+                   max_rte=protocol.max_rte if max_rte_m is None else max_rte_m)
 
 
 @dataclass
@@ -130,7 +130,8 @@ def make_pairs(inputs: EvalInputs, policy: str = "consecutive", sync_tolerance_s
 
 @dataclass
 class PairRecord:
-    """Everything measured for one pair; errors are None without ground truth or when registration failed."""
+    """Everything measured for one pair. Errors (None without ground truth) are those of the returned transform,
+    which is the identity for a failed registration; ``correct`` needs success and the protocol's bounds."""
 
     pair: int
     target_index: int
@@ -154,6 +155,8 @@ class PairRecord:
     overlap: float | None = None
     rre_deg: float | None = None
     rte_m: float | None = None
+    rmse_m: float | None = None
+    gt_inlier_ratio: float | None = None
     correct: bool = False
 
     def row(self, stages: Sequence[str]) -> dict[str, Any]:
@@ -177,9 +180,10 @@ def overlap_ratio(source: np.ndarray, target: np.ndarray, T_target_source: np.nd
     return float(np.mean(np.isfinite(distances)))
 
 
-def run_pairs(inputs: EvalInputs, pairs: Sequence[Pair], registrar: Registrar, criteria: SuccessCriteria,
+def run_pairs(inputs: EvalInputs, pairs: Sequence[Pair], registrar: Registrar, protocol: BenchmarkProtocol,
               overlap_radius: float) -> Iterator[tuple[PairRecord, RegistrationResult]]:
-    """Register every pair; measure errors, distance and overlap where ground truth exists."""
+    """Register every pair; measure errors (RRE, RTE, RMSE), the correspondences' true inlier ratio, distance and
+    overlap where ground truth exists."""
     for number, pair in enumerate(pairs):
         source, target = inputs.source.frames[pair.source], inputs.target.frames[pair.target]
         start = time.perf_counter()
@@ -199,10 +203,13 @@ def run_pairs(inputs: EvalInputs, pairs: Sequence[Pair], registrar: Registrar, c
             record.T_gt = T_gt.tolist()
             record.distance_m = float(np.linalg.norm(T_gt[:3, 3]))
             record.overlap = overlap_ratio(source.points, target.points, T_gt, overlap_radius)
-            if result.success:
-                record.rre_deg = rotation_error_deg(T_est[:3, :3], T_gt[:3, :3])
-                record.rte_m = translation_error(T_est[:3, 3], T_gt[:3, 3])
-                record.correct = record.rre_deg <= criteria.max_rre_deg and record.rte_m <= criteria.max_rte_m
+            record.rre_deg, record.rte_m = rre_deg(T_est, T_gt), rte(T_est, T_gt)
+            record.rmse_m = registration_rmse(T_est, T_gt, source.points)
+            matches = result.correspondences
+            if len(matches):
+                record.gt_inlier_ratio = inlier_ratio(matches.source, matches.target, T_gt,
+                                                      protocol.inlier_threshold)
+            record.correct = bool(result.success and protocol.success(record.rre_deg, record.rte_m, record.rmse_m))
         yield record, result
 
 
@@ -227,7 +234,7 @@ def _recall_by(records: Sequence[PairRecord], key: str, edges: Sequence[float]) 
     return bins
 
 
-def summarize(records: Sequence[PairRecord], criteria: SuccessCriteria, inputs: EvalInputs) -> dict[str, Any]:
+def summarize(records: Sequence[PairRecord], protocol: BenchmarkProtocol, inputs: EvalInputs) -> dict[str, Any]:
     """Registration recall (correct / all pairs), errors of the correct pairs, timings, and recall by bin."""
     evaluated = [r for r in records if r.T_gt is not None]
     correct = [r for r in evaluated if r.correct]
@@ -242,12 +249,13 @@ def summarize(records: Sequence[PairRecord], criteria: SuccessCriteria, inputs: 
         "target_topic": inputs.target.topic,
         "ground_truth": inputs.trajectory.label if inputs.trajectory else None,
         "pseudo_ground_truth": bool(inputs.trajectory and inputs.trajectory.pseudo),
-        "criteria": asdict(criteria), "clouds": len(inputs.source.frames),
+        "protocol": asdict(protocol), "clouds": len(inputs.source.frames),
         "skipped_messages": sum(skipped.values()), "skipped_by_reason": skipped,
         "clouds_without_ground_truth": inputs.without_ground_truth,
         "pairs": len(records), "registered": len(registered), "correct": len(correct),
         "registration_recall": len(correct) / len(evaluated) if evaluated else None,
         "rre_deg": _stats([r.rre_deg for r in correct]), "rte_m": _stats([r.rte_m for r in correct]),
+        "rmse_m": _stats([r.rmse_m for r in correct]),
         "rre_deg_registered": _stats([r.rre_deg for r in registered if r.rre_deg is not None]),
         "rte_m_registered": _stats([r.rte_m for r in registered if r.rte_m is not None]),
         "seconds_per_pair": _stats(seconds), "bag_read_seconds": inputs.read_seconds,
@@ -300,31 +308,38 @@ def plot_trajectory(inputs: EvalInputs, pairs: Sequence[Pair], records: Sequence
     plt.close(figure)
 
 
-def plot_error_histograms(records: Sequence[PairRecord], criteria: SuccessCriteria, path: Path) -> None:
-    """Histograms of rotation and translation errors of the registered pairs, with the success bounds."""
-    figure, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for ax, key, bound, unit in ((axes[0], "rre_deg", criteria.max_rre_deg, "RRE (deg)"),
-                                 (axes[1], "rte_m", criteria.max_rte_m, "RTE (m)")):
-        values = [getattr(r, key) for r in records if getattr(r, key) is not None]
+def _error_panels(protocol: BenchmarkProtocol) -> list[tuple[str, float | None, str]]:
+    return [("rre_deg", protocol.max_rre_deg, "RRE (deg)"), ("rte_m", protocol.max_rte, "RTE (m)"),
+            ("rmse_m", protocol.max_rmse, "RMSE (m)")]
+
+
+def plot_error_histograms(records: Sequence[PairRecord], protocol: BenchmarkProtocol, path: Path) -> None:
+    """Histograms of RRE, RTE and RMSE of the registered pairs, with the protocol's bounds where it sets them."""
+    registered = [r for r in records if r.status == "ok" and r.rre_deg is not None]
+    figure, axes = plt.subplots(1, 3, figsize=(14, 4))
+    for ax, (key, bound, unit) in zip(axes, _error_panels(protocol)):
+        values = [getattr(r, key) for r in registered]
         if values:
             ax.hist(values, bins=30, color="tab:blue")
-        ax.axvline(bound, color="tab:red", ls="--", label=f"bound {bound:g}")
+        if bound is not None:
+            ax.axvline(bound, color="tab:red", ls="--", label=f"bound {bound:g}")
+            ax.legend()
         ax.set_xlabel(unit)
         ax.set_ylabel("pairs")
-        ax.legend()
+    figure.suptitle(f"errors of {len(registered)} registered pairs ({protocol.name} protocol)")
     figure.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(figure)
 
 
-def plot_error_vs_distance(records: Sequence[PairRecord], criteria: SuccessCriteria, path: Path) -> None:
-    """Rotation and translation error against the true distance between the scans, coloured by outcome."""
-    figure, axes = plt.subplots(1, 2, figsize=(10, 4))
+def plot_error_vs_distance(records: Sequence[PairRecord], protocol: BenchmarkProtocol, path: Path) -> None:
+    """RRE, RTE and RMSE against the true distance between the scans, coloured by outcome."""
     shown = [r for r in records if r.rre_deg is not None]
-    for ax, key, bound, unit in ((axes[0], "rre_deg", criteria.max_rre_deg, "RRE (deg)"),
-                                 (axes[1], "rte_m", criteria.max_rte_m, "RTE (m)")):
+    figure, axes = plt.subplots(1, 3, figsize=(14, 4))
+    for ax, (key, bound, unit) in zip(axes, _error_panels(protocol)):
         ax.scatter([r.distance_m for r in shown], [getattr(r, key) for r in shown], s=12,
                    c=[_pair_colour(r) for r in shown])
-        ax.axhline(bound, color="tab:red", ls="--", lw=1)
+        if bound is not None:
+            ax.axhline(bound, color="tab:red", ls="--", lw=1)
         ax.set_xlabel("distance between scans (m)")
         ax.set_ylabel(unit)
     figure.savefig(path, dpi=110, bbox_inches="tight")
@@ -355,7 +370,7 @@ def _write_result(bag: BagWriter, out: OutputBag, inputs: EvalInputs, pair: Pair
                               result.inlier_mask)
 
 
-def evaluate_bag(inputs: EvalInputs, pairs: Sequence[Pair], registrar: Registrar, criteria: SuccessCriteria,
+def evaluate_bag(inputs: EvalInputs, pairs: Sequence[Pair], registrar: Registrar, protocol: BenchmarkProtocol,
                  out_dir: str | Path, overlap_radius: float, out_storage: str | None = None,
                  progress: bool = True) -> dict[str, Any]:
     """Run every pair and write tables, plots and the output bag into ``out_dir``; return the summary."""
@@ -372,18 +387,18 @@ def evaluate_bag(inputs: EvalInputs, pairs: Sequence[Pair], registrar: Registrar
         for frame, pose in zip(inputs.source.frames, inputs.source_poses):
             bag.write_pose(out.topics["ground_truth"], frame.stamp_ns, out.world_frame, pose)
         bar = tqdm(total=len(pairs), unit="pair", disable=not progress, desc="bag-eval")
-        for pair, (record, result) in zip(pairs, run_pairs(inputs, pairs, registrar, criteria, overlap_radius)):
+        for pair, (record, result) in zip(pairs, run_pairs(inputs, pairs, registrar, protocol, overlap_radius)):
             records.append(record)
             _write_result(bag, out, inputs, pair, result)
             bar.update(1)
             bar.set_postfix(recall=f"{sum(r.correct for r in records) / len(records):.2f}")
         bar.close()
-    summary = summarize(records, criteria, inputs)
+    summary = summarize(records, protocol, inputs)
     summary["method"] = registrar.name
     summary["output_bag"] = str(out.path)
     summary["output_topics"] = out.topics
     write_tables(records, summary, out_dir)
     plot_trajectory(inputs, pairs, records, out_dir / "trajectory.png")
-    plot_error_histograms(records, criteria, out_dir / "error_histograms.png")
-    plot_error_vs_distance(records, criteria, out_dir / "error_vs_distance.png")
+    plot_error_histograms(records, protocol, out_dir / "error_histograms.png")
+    plot_error_vs_distance(records, protocol, out_dir / "error_vs_distance.png")
     return summary

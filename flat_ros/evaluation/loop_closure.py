@@ -19,10 +19,13 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen before pyplot is imported)
 import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 from flat_ros.bags.pair_policies import Pair  # noqa: E402
 from flat_ros.bags.reader import CloudFrame  # noqa: E402
-from flat_ros.evaluation.bag_eval import PairRecord  # noqa: E402
+from flat_ros.evaluation.bag_eval import EvalInputs, PairRecord, run_pairs  # noqa: E402
+from flat_ros.evaluation.metrics import BenchmarkProtocol  # noqa: E402
+from flat_ros.registration.result import Registrar  # noqa: E402
 
 TRUE_WORDS = {"1", "true", "yes", "y", "t"}
 FALSE_WORDS = {"0", "false", "no", "n", "f"}
@@ -235,3 +238,39 @@ def _scan(row: dict[str, Any], role: str, frames: Sequence[CloudFrame], toleranc
             raise ValueError(f"{where}: no cloud within {tolerance_s} s of {role}_stamp {row[f'{role}_stamp']}")
         return index
     raise ValueError(f"{where}: give '{role}' (scan index) or '{role}_stamp' (seconds)")
+
+
+def check_loops(inputs: EvalInputs, pairs: Sequence[Pair], registrar: Registrar, protocol: BenchmarkProtocol,
+                policy: AcceptancePolicy, out_dir: str | Path, overlap_radius: float, min_overlap: float = 0.3,
+                flags: Sequence[bool | None] | None = None, progress: bool = True) -> dict[str, Any]:
+    """Register every candidate, decide, and write decisions, the summary and (with ground truth) the PR curve.
+
+    The summary holds the acceptance counts, precision and recall at ``policy``'s thresholds, and the lowest
+    confidence threshold that keeps precision at 100% on these candidates with the recall it leaves.
+    """
+    if not pairs:
+        raise ValueError("no loop candidates to check; widen --loop-radius or lower --loop-min-gap")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    records = []
+    for record, _ in tqdm(run_pairs(inputs, pairs, registrar, protocol, overlap_radius), total=len(pairs),
+                          unit="pair", disable=not progress, desc="loop-check"):
+        records.append(record)
+    decisions = decide(records, policy, min_overlap, flags)
+    write_decisions(decisions, out_dir)
+    summary: dict[str, Any] = {
+        "bag": inputs.bag, "method": registrar.name, "candidates": len(decisions),
+        "accepted": sum(d.accepted for d in decisions), "thresholds": asdict(policy), "min_overlap": min_overlap,
+        "protocol": asdict(protocol), "ground_truth": inputs.trajectory.label if inputs.trajectory else None,
+        "pseudo_ground_truth": bool(inputs.trajectory and inputs.trajectory.pseudo)}
+    if inputs.trajectory is not None:
+        chosen = precision_recall(decisions)
+        curve = pr_curve(records, decisions, policy)
+        plot_pr_curve(curve, chosen, out_dir / "pr_curve.png")
+        summary["at_thresholds"] = chosen
+        summary["full_precision_confidence"] = curve.full_precision_threshold
+        summary["full_precision_recall"] = curve.full_precision_recall
+        summary["pr_curve"] = {"confidence": curve.thresholds.tolist(), "precision": curve.precision.tolist(),
+                               "recall": curve.recall.tolist()}
+    (out_dir / "loop_summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+    return summary

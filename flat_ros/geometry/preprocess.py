@@ -52,8 +52,8 @@ def preprocess_cloud(points: np.ndarray, voxel_size: float, max_points: int | No
     distance from the sensor origin lies in that closed interval; voxel-grid subsample at ``voxel_size`` (voxel
     means); if ``max_points`` is not None and more points remain, keep a random subset of that size drawn with
     ``seed`` (the kept points stay in voxel order). Voxelising an already voxelised cloud again at the same size
-    leaves it unchanged (voxel means lie inside their cells). A cloud with nothing left gives a (0, 3) array: the caller decides whether that
-    is a failure (it knows its ``min_points``).
+    leaves it unchanged (voxel means lie inside their cells). A cloud with nothing left gives a (0, 3) array: the
+    caller decides whether that is a failure (it knows its ``min_points``).
     """
     array = as_point_array(points)
     if max_points is not None and (int(max_points) != max_points or max_points < 1):

@@ -127,6 +127,6 @@ def calibrate_neighbor_limits(clouds: Sequence[np.ndarray], voxel_size: float, n
         stages = stage_points(_check_arguments(cloud, voxel_size, num_stages, radius_factor), voxel_size, num_stages)
         for s, pts in enumerate(stages):
             radius = radius_factor * voxel_size * 2 ** s
-            counts[s].append(np.asarray(cKDTree(pts).query_ball_point(pts, radius, return_length=True,
-                                                                       workers=-1)))
+            tree = cKDTree(pts)
+            counts[s].append(np.asarray(tree.query_ball_point(pts, radius, return_length=True, workers=-1)))
     return [max(1, math.ceil(np.percentile(np.concatenate(c), percentile))) for c in counts]

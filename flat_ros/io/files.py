@@ -8,6 +8,7 @@ error.
 """
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -57,7 +58,8 @@ def save_cloud(path: str | Path, points: np.ndarray) -> None:
     if not np.isfinite(points).all():
         raise ValueError("points must all be finite to be saved")
     if suffix == ".npy":
-        np.save(path, points if points.dtype == np.float32 else points.astype(np.float64))
+        with path.open("wb") as file:  # a file object: np.save would append ".npy" to a name ending ".NPY"
+            np.save(file, points if points.dtype == np.float32 else points.astype(np.float64))
     elif suffix == ".bin":
         records = np.zeros((points.shape[0], 4), dtype=_KITTI_RECORD)
         records[:, :3] = points
@@ -81,7 +83,11 @@ def _read_kitti_bin(path: Path) -> np.ndarray:
     if size % record_bytes:
         raise ValueError(f"{path}: {size} bytes is not a whole number of {record_bytes}-byte KITTI records "
                          f"(float32 x y z intensity)")
-    return np.fromfile(path, dtype=_KITTI_RECORD).reshape(-1, 4)[:, :3]
+    try:
+        records = np.fromfile(path, dtype=_KITTI_RECORD)
+    except OSError as error:
+        raise ValueError(f"{path}: not readable ({error})") from None
+    return records.reshape(-1, 4)[:, :3]
 
 
 def _read_pth(path: Path) -> np.ndarray:
@@ -103,7 +109,10 @@ def _read_pth(path: Path) -> np.ndarray:
         with torch.serialization.safe_globals(allowed):
             content = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many unrelated types for a bad pickle; all mean "unreadable"
-        raise ValueError(f"{path}: not a readable .pth array of points ({type(error).__name__}: {error})") from None
+        refused = re.search(r"GLOBAL (\S+) was not an allowed global", str(error))
+        reason = (f"it holds a {refused.group(1)} object, which is never loaded" if refused
+                  else f"corrupt or not written by torch.save: {type(error).__name__}")
+        raise ValueError(f"{path}: not a readable .pth array of points ({reason})") from None
     if isinstance(content, torch.Tensor):
         return content.detach().numpy()
     if isinstance(content, np.ndarray):

@@ -36,6 +36,7 @@ _DATATYPE_OF_KIND_SIZE = {(dtype.kind, dtype.itemsize): code for code, dtype in 
 XYZ = ("x", "y", "z")
 # Names drivers give the per-point time, in the order they are looked up (Ouster ``t``, Velodyne ``time``, ...).
 TIME_FIELD_NAMES = ("t", "time", "time_stamp", "timestamp")
+_MAX_POINT_STEP = 2**31 - 1  # numpy dtypes must fit a C int
 
 
 # ----------------------------------------------------------------------------------------------------------- reading
@@ -45,30 +46,27 @@ def point_dtype(msg: Any) -> np.dtype:
     Raises ``ValueError`` when a field has an unknown datatype, a zero count, a bad or duplicate name, an offset
     outside the point, or overlaps another field, or when ``point_step`` is smaller than the fields need.
     """
-    fields = list(msg.fields)
+    fields = [_parse_field(field) for field in msg.fields]
     if not fields:
         raise ValueError("PointCloud2 has no fields")
-    point_step = _non_negative_int(msg.point_step, "point_step")
-    order = ">" if bool(msg.is_bigendian) else "<"
-    names: list[str] = []
-    formats: list[np.dtype] = []
-    offsets: list[int] = []
-    for field in fields:
-        name, offset, dtype = _field_layout(field, order)
-        if name in names:
-            raise ValueError(f"PointCloud2 field name {name!r} appears twice")
-        names.append(name)
-        formats.append(dtype)
-        offsets.append(offset)
-    needed = sum(dtype.itemsize for dtype in formats)
+    names = [field.name for field in fields]
+    duplicated = sorted({name for name in names if names.count(name) > 1})
+    if duplicated:
+        raise ValueError(f"PointCloud2 field name(s) {duplicated} appear twice")
+    point_step = _uint32(msg.point_step, "point_step")
+    if point_step > _MAX_POINT_STEP:
+        raise ValueError(f"PointCloud2 point_step {point_step} exceeds the {_MAX_POINT_STEP} bytes numpy can view")
+    needed = sum(field.size for field in fields)
     if point_step < needed:
         raise ValueError(f"PointCloud2 point_step {point_step} is smaller than its fields ({needed} bytes together)")
-    for name, offset, dtype in zip(names, offsets, formats):
-        if offset + dtype.itemsize > point_step:
-            raise ValueError(f"PointCloud2 field {name!r} (offset {offset}, {dtype.itemsize} bytes) lies outside "
-                             f"the {point_step}-byte point")
-    _reject_overlaps(names, offsets, formats)
-    return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
+    for field in fields:
+        if field.offset + field.size > point_step:
+            raise ValueError(f"PointCloud2 field {field.name!r} (offset {field.offset}, {field.size} bytes) lies "
+                             f"outside the {point_step}-byte point")
+    _reject_overlaps(fields)
+    order = ">" if bool(msg.is_bigendian) else "<"
+    return np.dtype({"names": names, "formats": [field.dtype(order) for field in fields],
+                     "offsets": [field.offset for field in fields], "itemsize": point_step})
 
 
 def read_points(msg: Any, field_names: list[str] | tuple[str, ...] | None = None,
@@ -79,36 +77,14 @@ def read_points(msg: Any, field_names: list[str] | tuple[str, ...] | None = None
     clouds (``height`` > 1) are flattened row by row. Columns are zero-copy views of ``msg.data`` (read-only when
     the buffer is) when the byte order is the machine's and no point is dropped; otherwise they are copies in the
     machine's byte order. With ``skip_nans`` every point whose x, y or z is not finite is removed from every
-    column by one shared mask, so x, y and z must exist; without it no field is required.
+    column by one shared mask, so x, y and z must exist (count 1); without it no field is required.
     """
-    dtype = point_dtype(msg)
-    if skip_nans:
-        absent = [name for name in XYZ if name not in dtype.names]
-        if absent:
-            raise ValueError(f"PointCloud2 lacks coordinate field(s) {absent} needed to drop non-finite points; "
-                             f"it has {list(dtype.names)}")
-    wanted = list(dtype.names) if field_names is None else list(field_names)
-    missing = [name for name in wanted if name not in dtype.names]
-    if missing:
-        raise ValueError(f"PointCloud2 has no field(s) {missing}; it has {list(dtype.names)}")
-    points = _point_records(msg, dtype)
-    keep = _finite_xyz_mask(points) if skip_nans else None
-    columns = {}
-    for name in wanted:
-        column = points[name]
-        if keep is not None:
-            column = column[keep]
-        columns[name] = column.astype(column.dtype.newbyteorder("="), copy=False)
-    return columns
+    return _decode(msg, field_names, skip_nans, need_xyz=skip_nans)
 
 
 def read_xyz(msg: Any, skip_nans: bool = True) -> np.ndarray:
     """Return the ``(N, 3)`` float64 coordinates of ``msg`` (x, y, z of any datatype; non-finite points dropped)."""
-    columns = read_points(msg, XYZ, skip_nans=skip_nans)
-    for name in XYZ:
-        if columns[name].ndim != 1:
-            raise ValueError(f"PointCloud2 coordinate field {name!r} must have count 1, "
-                             f"not {columns[name].shape[1]}")
+    columns = _decode(msg, XYZ, skip_nans, need_xyz=True)
     return np.stack([columns[name] for name in XYZ], axis=1).astype(np.float64, copy=False)
 
 
@@ -139,8 +115,28 @@ def read_point_times(fields: Mapping[str, np.ndarray]) -> np.ndarray | None:
     return seconds - seconds.min()
 
 
-def _field_layout(field: Any, order: str) -> tuple[str, int, np.dtype]:
-    """Validate one PointField; return its name, offset and (sub-array) dtype in byte order ``order``."""
+@dataclass(frozen=True)
+class _Field:
+    """One validated PointField: name, byte offset, scalar type and number of values."""
+
+    name: str
+    offset: int
+    scalar: np.dtype
+    count: int
+
+    @property
+    def size(self) -> int:
+        """Bytes the field occupies in a point."""
+        return self.scalar.itemsize * self.count
+
+    def dtype(self, order: str) -> np.dtype:
+        """Build the field's numpy dtype in byte order ``order`` ('<' or '>'), a sub-array when ``count`` > 1."""
+        scalar = self.scalar.newbyteorder(order)
+        return scalar if self.count == 1 else np.dtype((scalar, (self.count,)))
+
+
+def _parse_field(field: Any) -> _Field:
+    """Validate one PointField (name, datatype, count, offset) without building any numpy type yet."""
     name = field.name
     if not isinstance(name, str) or not name:
         raise ValueError(f"PointCloud2 field name must be a non-empty string, got {name!r}")
@@ -148,28 +144,55 @@ def _field_layout(field: Any, order: str) -> tuple[str, int, np.dtype]:
     if datatype not in POINT_FIELD_DTYPES:
         raise ValueError(f"PointCloud2 field {name!r} has unknown datatype {datatype!r} "
                          f"(PointField knows 1..8: INT8 .. FLOAT64)")
-    count = _non_negative_int(field.count, f"field {name!r} count")
+    count = _uint32(field.count, f"field {name!r} count")
     if count == 0:
         raise ValueError(f"PointCloud2 field {name!r} has count 0")
-    offset = _non_negative_int(field.offset, f"field {name!r} offset")
-    scalar = POINT_FIELD_DTYPES[datatype].newbyteorder(order)
-    dtype = scalar if count == 1 else np.dtype((scalar, (count,)))
-    return name, offset, dtype
+    return _Field(name, _uint32(field.offset, f"field {name!r} offset"), POINT_FIELD_DTYPES[datatype], count)
 
 
-def _reject_overlaps(names: list[str], offsets: list[int], formats: list[np.dtype]) -> None:
+def _reject_overlaps(fields: list[_Field]) -> None:
     """Raise when two fields share bytes: their values would be garbage reinterpretations of each other."""
-    spans = sorted(zip(offsets, (o + f.itemsize for o, f in zip(offsets, formats)), names))
+    spans = sorted((field.offset, field.offset + field.size, field.name) for field in fields)
     for (_, end, name), (start, _, next_name) in zip(spans, spans[1:]):
         if start < end:
             raise ValueError(f"PointCloud2 fields {name!r} and {next_name!r} overlap (byte {start} < {end})")
 
 
+def _decode(msg: Any, field_names: list[str] | tuple[str, ...] | None, skip_nans: bool,
+            need_xyz: bool) -> dict[str, np.ndarray]:
+    """Validate ``msg``, view its points, and return the requested columns (see :func:`read_points`)."""
+    dtype = point_dtype(msg)
+    if need_xyz:
+        _check_coordinates(dtype)
+    wanted = list(dtype.names) if field_names is None else list(field_names)
+    missing = [name for name in wanted if name not in dtype.names]
+    if missing:
+        raise ValueError(f"PointCloud2 has no field(s) {missing}; it has {list(dtype.names)}")
+    points = _point_records(msg, dtype)
+    keep = _finite_xyz_mask(points) if skip_nans else None
+    columns = {}
+    for name in wanted:
+        column = points[name] if keep is None else points[name][keep]
+        columns[name] = column.astype(column.dtype.newbyteorder("="), copy=False)
+    return columns
+
+
+def _check_coordinates(dtype: np.dtype) -> None:
+    """Raise unless the points have x, y and z with one value each."""
+    absent = [name for name in XYZ if name not in dtype.names]
+    if absent:
+        raise ValueError(f"PointCloud2 lacks coordinate field(s) {absent}; it has {list(dtype.names)}")
+    for name in XYZ:
+        shape = dtype.fields[name][0].shape
+        if shape:
+            raise ValueError(f"PointCloud2 coordinate field {name!r} must have count 1, not {shape[0]}")
+
+
 def _point_records(msg: Any, dtype: np.dtype) -> np.ndarray:
     """View ``msg.data`` as a flat array of ``dtype`` records after checking sizes against the header."""
-    height = _non_negative_int(msg.height, "height")
-    width = _non_negative_int(msg.width, "width")
-    row_step = _non_negative_int(msg.row_step, "row_step")
+    height = _uint32(msg.height, "height")
+    width = _uint32(msg.width, "width")
+    row_step = _uint32(msg.row_step, "row_step")
     if row_step != width * dtype.itemsize:
         raise ValueError(f"PointCloud2 row_step {row_step} != width {width} * point_step {dtype.itemsize}")
     try:
@@ -188,21 +211,18 @@ def _finite_xyz_mask(points: np.ndarray) -> np.ndarray | None:
     keep = None
     for name in XYZ:
         column = points[name]
-        if column.ndim != 1:
-            raise ValueError(f"PointCloud2 coordinate field {name!r} must have count 1, not {column.shape[1]}")
-        if column.dtype.kind != "f":
-            continue
-        finite = np.isfinite(column)
-        keep = finite if keep is None else keep & finite
+        if column.dtype.kind == "f":
+            finite = np.isfinite(column)
+            keep = finite if keep is None else keep & finite
     if keep is None or keep.all():
         return None
     return keep
 
 
-def _non_negative_int(value: Any, what: str) -> int:
-    """``value`` as an int, or a ValueError naming ``what`` when it is not a non-negative integer."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < 0:
-        raise ValueError(f"PointCloud2 {what} must be a non-negative integer, got {value!r}")
+def _uint32(value: Any, what: str) -> int:
+    """``value`` as an int, or a ValueError naming ``what`` when it is not a uint32 (its type in the message)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or not 0 <= value < 2**32:
+        raise ValueError(f"PointCloud2 {what} must be a uint32 (integer in 0 .. {2**32 - 1}), got {value!r}")
     return int(value)
 
 
@@ -219,8 +239,10 @@ class _MessageTypes:
 
 
 def _rclpy_data(packed: np.ndarray) -> array.array:
-    """Wrap packed points the rclpy way: ``array.array('B')``, built from bytes by a single memcpy."""
-    return array.array("B", packed.tobytes())
+    """Wrap packed points the rclpy way: ``array.array('B')``, filled from the packed buffer by one memcpy."""
+    data = array.array("B")
+    data.frombytes(packed.view(np.uint8))
+    return data
 
 
 def _rosbags_data(packed: np.ndarray) -> np.ndarray:
@@ -304,13 +326,13 @@ def create_cloud(fields: Mapping[str, np.ndarray], *, header: Any = None, frame_
     if not isinstance(frame_id, str):
         raise ValueError(f"frame_id must be a string, got {frame_id!r}")
     sec, nanosec = _stamp_parts(0 if stamp is None else stamp)
+    types = _message_types(message_class)
     columns, count = _columns(fields)
     order = ">" if sys.byteorder == "big" else "<"
     dtype = np.dtype([(name, column.dtype.newbyteorder(order), column.shape[1:]) for name, column in columns.items()])
     packed = np.empty(count, dtype=dtype)
     for name, column in columns.items():
         packed[name] = column
-    types = _message_types(message_class)
     point_fields = [types.field(name=name, offset=dtype.fields[name][1],
                                 datatype=_DATATYPE_OF_KIND_SIZE[(column.dtype.kind, column.dtype.itemsize)],
                                 count=1 if column.ndim == 1 else column.shape[1])

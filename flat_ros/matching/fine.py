@@ -63,7 +63,9 @@ class FineMatcher(nn.Module):
         """Fine correspondences (source points (n, 3), target points (n, 3), scores (n,), patch-pair index (n,)).
 
         ``points_p`` (B, K, 3) and ``points_q`` (B, K', 3) are the patch members' coordinates, ``mask_p`` and
-        ``mask_q`` their validity. Ordered by patch pair, then by source row, then by target column.
+        ``mask_q`` their validity. Ordered by patch pair, then by source row, then by target column. Works on the
+        log assignment (the maxima are the same) and exponentiates only the kept entries; exact ties for a
+        row's or column's maximum keep every tied entry.
         """
         _check_patches(points_p, mask_p, "points_p")
         _check_patches(points_q, mask_q, "points_q")
@@ -72,12 +74,11 @@ class FineMatcher(nn.Module):
             raise ValueError(f"log_assignment must have shape {(batch, k + 1, k2 + 1)}, "
                              f"got {tuple(log_assignment.shape)}")
         valid = mask_p[:, :, None] & mask_q[:, None, :]
-        scores = log_assignment[:, :-1, :-1].exp().masked_fill(~valid, -1.0)
-        rows_best = scores.argmax(dim=2, keepdim=True)
-        cols_best = scores.argmax(dim=1, keepdim=True)
-        selected = torch.zeros_like(valid)
-        selected.scatter_(2, rows_best, True)
-        selected.scatter_(1, cols_best, True)
-        selected &= valid & (scores >= self.min_score)
+        real = log_assignment[:, :-1, :-1].masked_fill(~valid, float("-inf"))
+        selected = (real == real.amax(dim=2, keepdim=True)) | (real == real.amax(dim=1, keepdim=True))
+        selected &= valid
+        if self.min_score > 0.0:
+            selected &= real >= math.log(self.min_score)
         pair, row, col = selected.nonzero(as_tuple=True)
-        return points_p[pair, row], points_q[pair, col], scores[pair, row, col], pair
+        scores = real[pair, row, col].exp()
+        return points_p[pair, row], points_q[pair, col], scores, pair

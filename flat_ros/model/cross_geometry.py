@@ -45,6 +45,7 @@ import torch
 _SIGN_COS_TOL = 0.05   # |cos(v, p - centroid)| below which the normal fades to zero
 _EIGEN_GAP_TOL = 0.05  # (lambda2 - lambda1) / lambda3 below which the smallest eigenvector is not unique
 _TINY = 1e-12
+_LOG_FLOOR = -80.0     # exponents below this are treated as this (e^-80 ~ 2e-35)
 
 
 @dataclass
@@ -68,8 +69,8 @@ class CrossGeometry:
     similarity: torch.Tensor           # (N, M) s = plan * max(N, M), in [0, 1]
     eigen_features_p: torch.Tensor     # (N, 4) f^g
     eigen_features_q: torch.Tensor     # (M, 4)
-    angles_pq: torch.Tensor            # (N, M, k) theta^x_ij, x over the neighbours of p_i (radians)
-    angles_qp: torch.Tensor            # (M, N, k) theta^y_ji, y over the neighbours of q_j (radians)
+    angles_pq: torch.Tensor            # (k, N, M) theta^x_ij, slot x over the neighbours of p_i (radians)
+    angles_qp: torch.Tensor            # (k, M, N) theta^y_ji, slot y over the neighbours of q_j (radians)
 
 
 def check_points(points: torch.Tensor, name: str) -> None:
@@ -140,16 +141,38 @@ def intra_cloud_cost(points: torch.Tensor, normals: torch.Tensor, alpha: torch.T
     return torch.cdist(points, points).square() + alpha * torch.cdist(normals, normals).square()
 
 
+def _exp(x: torch.Tensor) -> torch.Tensor:
+    """``exp(x)`` with x floored at ``_LOG_FLOOR``: float32 ``exp`` takes a ~10x slower path where it underflows,
+    and entries below e^-80 (relative to the largest) are irrelevant to a transport plan."""
+    return torch.exp(x.clamp_min(_LOG_FLOOR))
+
+
+def _logsumexp(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """``torch.logsumexp`` over ``dim`` of a finite tensor, through :func:`_exp`."""
+    peak = x.amax(dim=dim, keepdim=True)
+    return (peak + _exp(x - peak).sum(dim=dim, keepdim=True).log()).squeeze(dim)
+
+
 def _sinkhorn_potentials(cost: torch.Tensor, epsilon: float, f: torch.Tensor, g: torch.Tensor,
                          iterations: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Log-domain Sinkhorn on uniform marginals from potentials (f, g); plan = exp((f_i + g_j - C_ij) / eps)."""
+    """Sinkhorn on uniform marginals from potentials (f, g); plan = exp((f_i + g_j - C_ij) / eps).
+
+    Log-stabilised with absorption (Schmitzer 2019): one log-domain projection pair brings the potentials to the
+    scale of ``cost``, the remaining ``iterations - 1`` pairs are cheap matrix-vector scalings of the resulting
+    kernel, and the scalings are absorbed back into the potentials at the end.
+    """
     n, m = cost.shape
     log_a, log_b = -math.log(n), -math.log(m)
-    scaled = -cost / epsilon
-    for _ in range(iterations):
-        f = epsilon * (log_a - torch.logsumexp(scaled + g[None, :] / epsilon, dim=1))
-        g = epsilon * (log_b - torch.logsumexp(scaled + f[:, None] / epsilon, dim=0))
-    return f, g
+    f = epsilon * (log_a - _logsumexp((g[None, :] - cost) / epsilon, dim=1))
+    g = epsilon * (log_b - _logsumexp((f[:, None] - cost) / epsilon, dim=0))
+    if iterations == 1:
+        return f, g
+    kernel = _exp((f[:, None] + g[None, :] - cost) / epsilon)
+    u, v = kernel.new_ones(n), kernel.new_ones(m)
+    for _ in range(iterations - 1):
+        u = (1.0 / n) / (kernel @ v)
+        v = (1.0 / m) / (kernel.T @ u)
+    return f + epsilon * u.log(), g + epsilon * v.log()
 
 
 def _gw_linearisation(cost_p: torch.Tensor, cost_q: torch.Tensor, plan: torch.Tensor) -> torch.Tensor:
@@ -176,10 +199,10 @@ def entropic_gromov_wasserstein(cost_p: torch.Tensor, cost_q: torch.Tensor, epsi
         for _ in range(outer_iterations):
             lin = _gw_linearisation(cp, cq, plan)
             f, g = _sinkhorn_potentials(lin, epsilon, f, g, sinkhorn_iterations)
-            plan = torch.exp((f[:, None] + g[None, :] - lin) / epsilon)
+            plan = _exp((f[:, None] + g[None, :] - lin) / epsilon)
     lin = _gw_linearisation(cost_p, cost_q, plan)
     f, g = _sinkhorn_potentials(lin, epsilon, f, g, 1)
-    return torch.exp((f[:, None] + g[None, :] - lin) / epsilon)
+    return _exp((f[:, None] + g[None, :] - lin) / epsilon)
 
 
 def plan_similarity(plan: torch.Tensor) -> torch.Tensor:
@@ -197,22 +220,26 @@ def eigen_features(points: torch.Tensor, eigenvalues: torch.Tensor, center_eigen
 
 def cross_angles(features_a: torch.Tensor, features_b: torch.Tensor, neighbors_a: torch.Tensor,
                  mask_a: torch.Tensor) -> torch.Tensor:
-    """``theta^x_ij`` (Na, Nb, k): angle between ``f_ai - f_bj`` and ``f_x - f_bj`` for x over the neighbours of a_i.
+    """``theta^x_ij`` as a (k, Na, Nb) tensor: slot x holds the angle between ``f_ai - f_bj`` and ``f_x - f_bj``
+    for the x-th neighbour of a_i (masked slots use the nearest neighbour: harmless for the maximum over x).
 
-    Masked neighbour slots use the nearest neighbour instead (harmless for the maximum over x). Computed one
-    (Na, Nb) slice per neighbour slot.
+    Computed from Gram matrices of the features, centred on their joint mean to limit cancellation.
     """
-    slots = torch.where(mask_a, neighbors_a, neighbors_a[:, :1])
-    to_i = features_a[:, None, :] - features_b[None, :, :]                # (Na, Nb, 4)
-    norm_i = to_i.norm(dim=-1)
-    angles = []
-    for slot in range(slots.shape[1]):
-        to_x = features_a[slots[:, slot]][:, None, :] - features_b[None, :, :]
-        norms = norm_i * to_x.norm(dim=-1)
-        cos = (to_i * to_x).sum(dim=-1) / norms.clamp_min(_TINY)
-        cos = torch.where(norms > _TINY, cos, torch.ones_like(cos))
-        angles.append(torch.arccos(cos.clamp(-1.0, 1.0)))
-    return torch.stack(angles, dim=-1)
+    centre = torch.cat([features_a, features_b], dim=0).mean(dim=0)
+    fa, fb = features_a - centre, features_b - centre
+    slots = torch.where(mask_a, neighbors_a, neighbors_a[:, :1]).T               # (k, Na)
+    cross = fa @ fb.T                                                             # <f_ai, f_bj>
+    sq_b = fb.square().sum(dim=1)
+    sq_to_i = (fa.square().sum(dim=1)[:, None] - 2.0 * cross + sq_b[None, :]).clamp_min(0)  # |f_ai - f_bj|^2
+    def rows(matrix: torch.Tensor) -> torch.Tensor:
+        """``matrix[slots]`` (k, Na, ...) through index_select (much faster than advanced indexing on CPU)."""
+        return torch.index_select(matrix, 0, slots.reshape(-1)).view(*slots.shape, *matrix.shape[1:])
+
+    inner_ix = (fa[None, :, :] * rows(fa)).sum(dim=-1)                              # (k, Na): <f_ai, f_x>
+    dot = inner_ix[:, :, None] - cross[None] - rows(cross) + sq_b[None, None, :]
+    norms = (sq_to_i[None] * rows(sq_to_i)).sqrt()
+    cos = torch.where(norms > _TINY, dot / norms.clamp_min(_TINY), torch.ones_like(dot))
+    return torch.arccos(cos.clamp(-1.0, 1.0))
 
 
 def compute_cross_geometry(points_p: torch.Tensor, points_q: torch.Tensor, alpha: torch.Tensor,

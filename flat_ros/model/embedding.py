@@ -17,7 +17,7 @@ import math
 import torch
 from torch import nn
 
-# Rows of the (rows, k) input processed per step of the running maximum: small enough that a chunk's
+# Entries of the (k, entries) input processed per step of the running maximum: small enough that a chunk's
 # (rows, width) slices stay in the CPU cache, large enough that the Python loop overhead is negligible.
 _CHUNK_ROWS = 8192
 
@@ -74,7 +74,7 @@ class SinusoidLookup(nn.Module):
         pos = (u - lo) / step
         index = pos.detach().floor().clamp_(0, self.table_size - 2).long()
         weight = (pos - index.to(pos.dtype)).unsqueeze(-1)
-        gathered = packed[index]
+        gathered = torch.index_select(packed, 0, index.reshape(-1)).view(*index.shape, packed.shape[1])
         width = packed.shape[1] // 2
         return torch.addcmul(gathered[..., :width], gathered[..., width:], weight)
 
@@ -84,21 +84,21 @@ class SinusoidLookup(nn.Module):
         return self._interpolate(packed, u, lo, step)
 
     def max_over(self, u: torch.Tensor) -> torch.Tensor:
-        """``max_k Linear(sinusoid(u[..., k]))`` per output channel: shape ``u.shape[:-1] + (out_dim,)``.
+        """``max_k Linear(sinusoid(u[k]))`` per output channel, k the LEADING dim: shape ``u.shape[1:] + (out,)``.
 
-        The maximum is a running maximum over the k slices of each chunk of rows; nothing of size
-        ``rows x k x out_dim`` is allocated.
+        Slot-major input keeps every slot contiguous. The maximum is a running maximum over the k slices of each
+        chunk of entries; nothing of size ``k x entries x out_dim`` is allocated.
         """
-        if u.dim() < 1 or u.shape[-1] == 0:
-            raise ValueError(f"max_over needs a trailing non-empty k dimension, got shape {tuple(u.shape)}")
+        if u.dim() < 2 or u.shape[0] == 0:
+            raise ValueError(f"max_over needs a leading non-empty k dimension, got shape {tuple(u.shape)}")
         packed, lo, step = self._table(u)
-        flat = u.reshape(-1, u.shape[-1])
+        flat = u.reshape(u.shape[0], -1)
         chunks = []
-        for start in range(0, flat.shape[0], _CHUNK_ROWS):
-            block = flat[start:start + _CHUNK_ROWS]
-            best = self._interpolate(packed, block[:, 0], lo, step)
-            for slot in range(1, block.shape[1]):
-                best = torch.maximum(best, self._interpolate(packed, block[:, slot], lo, step))
+        for start in range(0, flat.shape[1], _CHUNK_ROWS):
+            block = flat[:, start:start + _CHUNK_ROWS]
+            best = self._interpolate(packed, block[0], lo, step)
+            for slot in range(1, block.shape[0]):
+                best = torch.maximum(best, self._interpolate(packed, block[slot], lo, step))
             chunks.append(best)
         out = torch.cat(chunks, dim=0) if len(chunks) > 1 else chunks[0]
-        return out.reshape(*u.shape[:-1], out.shape[-1])
+        return out.reshape(*u.shape[1:], out.shape[-1])

@@ -44,6 +44,12 @@ class CloudBranch:
     patch_mask: torch.Tensor           # (Ns, K) bool
     patch_feats: torch.Tensor          # (Ns, K, fine_dim) after local geometric self-attention
 
+    def patch_points(self, pairs: torch.Tensor | None = None) -> torch.Tensor:
+        """(Ns, K, 3) coordinates of the patch members (zeros where the mask is False), optionally of ``pairs``."""
+        padded = torch.cat([self.fine_points, self.fine_points.new_zeros((1, 3))], dim=0)
+        index = self.patch_index if pairs is None else self.patch_index[pairs]
+        return padded[index]
+
 
 @dataclass
 class FlatOutput:
@@ -124,11 +130,8 @@ class FLAT(nn.Module):
         pair_p, pair_q = coarse_pairs[:, 0], coarse_pairs[:, 1]
         fine_log = self.fine_matcher(branch_p.patch_feats[pair_p], branch_q.patch_feats[pair_q],
                                      branch_p.patch_mask[pair_p], branch_q.patch_mask[pair_q])
-        padded_p = torch.cat([branch_p.fine_points, branch_p.fine_points.new_zeros((1, 3))], dim=0)
-        padded_q = torch.cat([branch_q.fine_points, branch_q.fine_points.new_zeros((1, 3))], dim=0)
-        corr = self.fine_matcher.extract(fine_log, padded_p[branch_p.patch_index[pair_p]],
-                                         padded_q[branch_q.patch_index[pair_q]], branch_p.patch_mask[pair_p],
-                                         branch_q.patch_mask[pair_q])
+        corr = self.fine_matcher.extract(fine_log, branch_p.patch_points(pair_p), branch_q.patch_points(pair_q),
+                                         branch_p.patch_mask[pair_p], branch_q.patch_mask[pair_q])
         return (fine_log, *corr)
 
     def forward(self, source: Pyramid, target: Pyramid, coarse_pairs: torch.Tensor | None = None,

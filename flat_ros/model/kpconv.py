@@ -57,11 +57,11 @@ def kernel_influence(q_points: torch.Tensor, s_points: torch.Tensor, neighbors: 
 
     Computed as ``|o|^2 + |k|^2 - 2 o.k`` in one (N H, 3) x (3, K) product and in-place element-wise steps (the
     dominant cost of the backbone otherwise); the result is a transposed view of an (N_q, H, K) buffer, which
-    ``torch.bmm`` consumes without a copy.
+    ``torch.bmm`` consumes without a copy. Geometry only: call it without autograd (``KernelGeometry.build`` does).
     """
     padded = torch.cat([s_points, s_points.new_zeros((1, 3))], dim=0)
-    offsets = gather(padded, neighbors) - q_points[:, None, :]                                   # (N, H, 3)
-    influence = offsets @ kernel.T                                                       # (N, H, K)
+    offsets = gather(padded, neighbors) - q_points[:, None, :]                       # (N, H, 3)
+    influence = offsets @ kernel.T                                                   # (N, H, K)
     influence.mul_(-2.0).add_((offsets * offsets).sum(-1, keepdim=True)).add_((kernel * kernel).sum(-1))
     influence.clamp_(min=0.0).sqrt_().mul_(-1.0 / sigma).add_(1.0).clamp_(min=0.0)
     influence.mul_((neighbors < len(s_points)).unsqueeze(-1))
@@ -98,11 +98,14 @@ class KPConv(nn.Module):
         nn.init.kaiming_uniform_(self.weight.view(kernel_size * in_channels, out_channels).T, a=math.sqrt(5))
 
     def forward(self, feats: torch.Tensor, geometry: KernelGeometry) -> torch.Tensor:
+        """Convolve support features over the geometry's neighbour lists (one output row per query point)."""
+        kernel_size, in_channels, out_channels = self.weight.shape
         if feats.shape[0] != geometry.num_support:
             raise ValueError(f"KPConv got {feats.shape[0]} support features for {geometry.num_support} points")
-        kernel_size, in_channels, out_channels = self.weight.shape
+        if geometry.influence.shape[1] != kernel_size:
+            raise ValueError(f"KPConv has {kernel_size} kernel points, the geometry {geometry.influence.shape[1]}")
         padded = torch.cat([feats, feats.new_zeros((1, feats.shape[1]))], dim=0)
-        weighted = torch.bmm(geometry.influence, gather(padded, geometry.neighbors))             # (N, K, C_in)
+        weighted = torch.bmm(geometry.influence, gather(padded, geometry.neighbors))     # (N, K, C_in)
         out = weighted.reshape(-1, kernel_size * in_channels) @ self.weight.reshape(-1, out_channels)
         return out * geometry.inv_count
 

@@ -20,17 +20,31 @@ from flat_ros.registration.procrustes import MIN_TOTAL_WEIGHT, weighted_procrust
 _RESIDUAL_CHUNK = 4_000_000
 
 
-def _residuals(transforms: torch.Tensor, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """|R p + t - q| of every correspondence (n,) under every transform (H, 4, 4): shape (H, n)."""
-    moved = torch.einsum("hij,nj->hni", transforms[:, :3, :3], source) + transforms[:, None, :3, 3]
-    return (moved - target[None]).norm(dim=2)
+def _residual_features(source: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-correspondence terms (n, 15) and constants (n,) of the expanded squared residual (see below)."""
+    outer = (target[:, :, None] * source[:, None, :]).reshape(-1, 9)
+    features = torch.cat([source, target, outer], dim=1)
+    return features, (source * source).sum(dim=1) + (target * target).sum(dim=1)
 
 
-def _count_inliers(transforms: torch.Tensor, source: torch.Tensor, target: torch.Tensor,
+def _squared_residuals(transforms: torch.Tensor, features: torch.Tensor, constants: torch.Tensor) -> torch.Tensor:
+    """|R p + t - q|^2 of every correspondence under every transform (H, 4, 4): shape (H, n).
+
+    Expanded as |p|^2 + |q|^2 + |t|^2 + 2 (R^T t).p - 2 t.q - 2 <R, q p^T>, i.e. one (H, 15) x (15, n) product,
+    so no (H, n, 3) tensor of moved points is ever formed. float64 keeps the cancellation harmless.
+    """
+    rotation, translation = transforms[:, :3, :3], transforms[:, :3, 3]
+    coefficients = torch.cat([2.0 * torch.einsum("hji,hj->hi", rotation, translation), -2.0 * translation,
+                              -2.0 * rotation.reshape(-1, 9)], dim=1)
+    return (coefficients @ features.T + constants[None] + (translation * translation).sum(dim=1)[:, None]
+            ).clamp(min=0.0)
+
+
+def _count_inliers(transforms: torch.Tensor, features: torch.Tensor, constants: torch.Tensor,
                    radius: float) -> torch.Tensor:
     """Inlier count (H,) of each hypothesis, evaluated in chunks of hypotheses to bound memory."""
-    step = max(1, _RESIDUAL_CHUNK // max(source.shape[0], 1))
-    counts = [(_residuals(transforms[i:i + step], source, target) < radius).sum(dim=1)
+    step = max(1, _RESIDUAL_CHUNK // max(features.shape[0], 1))
+    counts = [(_squared_residuals(transforms[i:i + step], features, constants) < radius ** 2).sum(dim=1)
               for i in range(0, transforms.shape[0], step)]
     return torch.cat(counts)
 
@@ -88,12 +102,16 @@ def local_to_global(source: torch.Tensor | np.ndarray, target: torch.Tensor | np
         hypotheses = weighted_procrustes(patch_src, patch_tgt, patch_w)
     else:
         hypotheses = weighted_procrustes(src, tgt, weight)[None]
-    best = int(_count_inliers(hypotheses, src, tgt, acceptance_radius).argmax())
+    features, constants = _residual_features(src, tgt)
+    best = int(_count_inliers(hypotheses, features, constants, acceptance_radius).argmax())
     transform = hypotheses[best]
+
+    def inliers_of(candidate: torch.Tensor) -> torch.Tensor:
+        return _squared_residuals(candidate[None], features, constants)[0] < acceptance_radius ** 2
+
     for _ in range(rounds):
-        inliers = _residuals(transform[None], src, tgt)[0] < acceptance_radius
+        inliers = inliers_of(transform)
         if int(inliers.sum()) < 3 or float((weight * inliers).sum()) <= MIN_TOTAL_WEIGHT:
             break
         transform = weighted_procrustes(src, tgt, weight * inliers)
-    inliers = _residuals(transform[None], src, tgt)[0] < acceptance_radius
-    return transform.cpu().numpy(), inliers.cpu().numpy()
+    return transform.cpu().numpy(), inliers_of(transform).cpu().numpy()

@@ -40,6 +40,8 @@ o3reg = o3d.pipelines.registration
 SECTION = "refinement"
 METHODS = ("kiss_icp", "open3d")
 OPEN3D_VARIANTS = ("point_to_plane", "gicp")
+#: How far from orthonormal (R^T R - I, det R - 1) an initial transform may be; real ground-truth files reach 5e-4.
+RIGID_TOLERANCE = 1e-3
 #: Fewest points (after downsampling) a refinement accepts: normals need a few neighbours.
 MIN_POINTS = 10
 #: Normals are fitted within this many voxel sizes, to at most this many neighbours.
@@ -47,6 +49,16 @@ NORMAL_RADIUS_VOXELS = 2.0
 NORMAL_MAX_NEIGHBOURS = 30
 #: Squared residuals are floored here before dividing by sigma^2 (noiseless synthetic data).
 _MIN_SIGMA_SQUARED = 1e-12
+
+
+def _orthonormalised(T: np.ndarray) -> np.ndarray:
+    """T with its rotation block projected onto SO(3) (SVD): a transform that is rigid only to a few decimals (a
+    ground-truth file, a float32 estimate) would otherwise abort the process inside KISS-ICP's Sophus checks."""
+    u, _, vh = np.linalg.svd(T[:3, :3])
+    rotation = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vh)]) @ vh
+    out = np.array(T, dtype=np.float64)
+    out[:3, :3] = rotation
+    return out
 
 
 def _downsample(points: np.ndarray, voxel_size: float, with_normals: bool) -> o3d.geometry.PointCloud:
@@ -119,12 +131,13 @@ def refine(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, method: s
 
     ``cfg`` is the preset's ``refinement`` section (keys ``max_correspondence_distance``, ``voxel_size``,
     ``max_iterations``, ``open3d_variant``, ``kiss_max_points_per_voxel``, ``kiss_convergence_criterion``).
-    Raises ValueError for an unknown method, a non-rigid T_init or clouds with too few finite points.
+    Raises ValueError for an unknown method, a non-rigid T_init or clouds with too few finite points. A T_init
+    that is rigid to RIGID_TOLERANCE has its rotation re-orthonormalised before ICP starts (``T_before`` records it as given).
     """
     if method not in METHODS:
         raise ValueError(f"unknown refinement method '{method}'; choose one of {', '.join(METHODS)}")
     T_before = np.asarray(T_init, dtype=np.float64)
-    if not is_rigid(T_before, tol=1e-4):
+    if not is_rigid(T_before, tol=RIGID_TOLERANCE):
         raise ValueError("T_init must be a finite 4x4 rigid transform")
     voxel_size = float(config_value(cfg, SECTION, "voxel_size"))
     max_distance = float(config_value(cfg, SECTION, "max_correspondence_distance"))
@@ -138,8 +151,8 @@ def refine(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, method: s
             raise ValueError(f"{name} cloud has {len(cloud.points)} points after {voxel_size} m voxels, "
                              f"refinement needs at least {MIN_POINTS}")
     align = _align_kiss_icp if method == "kiss_icp" else _align_open3d
-    T_after = np.asarray(align(source_down, target_down, T_before, cfg), dtype=np.float64)
-    if not is_rigid(T_after, tol=1e-4):
+    T_after = np.asarray(align(source_down, target_down, _orthonormalised(T_before), cfg), dtype=np.float64)
+    if not is_rigid(T_after, tol=RIGID_TOLERANCE):
         raise ValueError(f"{method} refinement returned a non-rigid transform")
     evaluation = o3reg.evaluate_registration(source_down, target_down, max_distance, T_after)
     covariance = gauss_newton_covariance(np.asarray(source_down.points), np.asarray(target_down.points),

@@ -24,6 +24,16 @@ from torch import nn
 _DISTANCE_EPS = 1e-12
 
 
+def _full_precision(tensor: torch.Tensor) -> torch.Tensor:
+    """``tensor`` in float32 unless it is float64: half precision breaks sqrt near 0 and large exponents."""
+    return tensor if tensor.dtype == torch.float64 else tensor.float()
+
+
+def _no_autocast(device: torch.device) -> torch.autocast:
+    """A region where mixed-precision autocast is off, so the losses are computed at full precision."""
+    return torch.autocast(device_type=device.type, enabled=False)
+
+
 def _check_finite(tensor: torch.Tensor, name: str) -> None:
     if not torch.isfinite(tensor).all():
         raise ValueError(f"{name} contains NaN or infinite values")
@@ -45,23 +55,23 @@ def coarse_matching_loss(log_assignment: torch.Tensor, overlap_targets: torch.Te
     _check_finite(overlap_targets, "overlap_targets")
     if (overlap_targets < 0).any() or (overlap_targets > 1).any():
         raise ValueError("overlap_targets must be overlap ratios in [0, 1]")
-    weights = overlap_targets.to(log_assignment.dtype)
-    total = weights.sum()
-    if total <= 0:
-        raise ValueError("overlap_targets are all zero: no patch pair overlaps under the ground truth, so the "
-                         "coarse loss is undefined for this pair")
-    block = log_assignment[:n, :m]
-    positive = weights > 0
-    if not torch.isfinite(block[positive]).all():
-        raise ValueError("log_assignment is not finite where the ground truth has overlap")
-    weighted = torch.where(positive, weights * block, torch.zeros_like(block))
-    return -weighted.sum() / total
+    with _no_autocast(log_assignment.device):
+        block = _full_precision(log_assignment)[:n, :m]
+        weights = overlap_targets.to(device=block.device, dtype=block.dtype)
+        total = weights.sum()
+        if total <= 0:
+            raise ValueError("overlap_targets are all zero: no patch pair overlaps under the ground truth, so the "
+                             "coarse loss is undefined for this pair")
+        positive = weights > 0
+        if not torch.isfinite(block[positive]).all():
+            raise ValueError("log_assignment is not finite where the ground truth has overlap")
+        weighted = torch.where(positive, weights * block, torch.zeros_like(block))
+        return -weighted.sum() / total
 
 
 def _transform_points(points: torch.Tensor, T: torch.Tensor | np.ndarray) -> torch.Tensor:
     """Apply a 4x4 transform to (..., 3) points (the ground truth is data: no gradient flows through it)."""
-    T = torch.as_tensor(np.asarray(T) if not isinstance(T, torch.Tensor) else T, dtype=points.dtype,
-                        device=points.device)
+    T = torch.as_tensor(T, dtype=points.dtype, device=points.device)
     if tuple(T.shape) != (4, 4) or not torch.isfinite(T).all():
         raise ValueError(f"T must be a finite 4x4 transform, got shape {tuple(T.shape)}")
     return points @ T[:3, :3].T + T[:3, 3]
@@ -133,32 +143,32 @@ def fine_circle_loss(feats_p: torch.Tensor, feats_q: torch.Tensor, points_p: tor
     if not 0 < positive_radius < negative_radius:
         raise ValueError(f"radii must satisfy 0 < positive_radius < negative_radius, got {positive_radius}, "
                          f"{negative_radius}")
-    scale = torch.as_tensor(log_scale, dtype=feats_p.dtype, device=feats_p.device)
-    if not torch.isfinite(scale) or scale < 1:
-        raise ValueError(f"the circle-loss scale omega must be >= 1, got {float(scale)}")
     _check_finite(feats_p, "feats_p")
     _check_finite(feats_q, "feats_q")
-
-    moved = _transform_points(points_p.detach(), T)
-    spatial = torch.cdist(moved, points_q.detach().to(moved.dtype))          # (B, K, K')
-    valid = mask_p[:, :, None] & mask_q[:, None, :]
-    positive = valid & (spatial < positive_radius)
-    negative = valid & (spatial > negative_radius)
-    unit_p = F.normalize(feats_p, dim=-1)
-    unit_q = F.normalize(feats_q, dim=-1)
-    cosine = unit_p @ unit_q.transpose(1, 2)
-    feature_dist = torch.sqrt((2.0 - 2.0 * cosine).clamp(min=_DISTANCE_EPS))
-    loss_p = _circle_direction(feature_dist, positive, negative, positive_margin, negative_margin, scale)
-    loss_q = _circle_direction(feature_dist.transpose(1, 2), positive.transpose(1, 2), negative.transpose(1, 2),
-                               positive_margin, negative_margin, scale)
-    return 0.5 * (loss_p + loss_q)
+    with _no_autocast(feats_p.device):
+        feats_p, feats_q = _full_precision(feats_p), _full_precision(feats_q)
+        scale = torch.as_tensor(log_scale, device=feats_p.device).to(feats_p.dtype)
+        if not torch.isfinite(scale) or scale < 1:
+            raise ValueError(f"the circle-loss scale omega must be >= 1, got {float(scale)}")
+        moved = _transform_points(_full_precision(points_p.detach()), T)
+        spatial = torch.cdist(moved, points_q.detach().to(moved.dtype))          # (B, K, K')
+        valid = mask_p[:, :, None] & mask_q[:, None, :]
+        positive = valid & (spatial < positive_radius)
+        negative = valid & (spatial > negative_radius)
+        cosine = F.normalize(feats_p, dim=-1) @ F.normalize(feats_q, dim=-1).transpose(1, 2)
+        feature_dist = torch.sqrt((2.0 - 2.0 * cosine).clamp(min=_DISTANCE_EPS))
+        loss_p = _circle_direction(feature_dist, positive, negative, positive_margin, negative_margin, scale)
+        loss_q = _circle_direction(feature_dist.transpose(1, 2), positive.transpose(1, 2),
+                                   negative.transpose(1, 2), positive_margin, negative_margin, scale)
+        return 0.5 * (loss_p + loss_q)
 
 
 def overlap_loss(pred: torch.Tensor, target: torch.Tensor, balanced: bool = True) -> torch.Tensor:
     """Binary cross-entropy of overlap scores ``pred`` (N,) in [0, 1] against ``target`` (N,) in {0, 1}.
 
     With ``balanced`` each class present contributes half of the loss (per-class mean), so that a pair with 10%
-    overlap is not learned as "nothing overlaps". Computed in float32 outside autocast (BCE is not autocast-safe).
+    overlap is not learned as "nothing overlaps". Computed in float32 outside autocast (BCE is not autocast-safe;
+    the other losses are computed outside autocast too).
     """
     if pred.ndim != 1 or tuple(target.shape) != tuple(pred.shape):
         raise ValueError(f"pred and target must both be (N,), got {tuple(pred.shape)} and {tuple(target.shape)}")
@@ -167,7 +177,7 @@ def overlap_loss(pred: torch.Tensor, target: torch.Tensor, balanced: bool = True
     _check_finite(pred, "overlap pred")
     if (pred < 0).any() or (pred > 1).any():
         raise ValueError("overlap predictions must be probabilities in [0, 1]")
-    with torch.autocast(device_type=pred.device.type, enabled=False):
+    with _no_autocast(pred.device):
         pred32 = pred.float()
         target32 = target.to(device=pred.device, dtype=torch.float32)
         if ((target32 != 0) & (target32 != 1)).any():

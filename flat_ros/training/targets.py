@@ -19,6 +19,7 @@ import torch
 from scipy import sparse
 from scipy.spatial import cKDTree
 
+from flat_ros.evaluation.metrics import GT_RIGIDITY_TOLERANCE
 from flat_ros.geometry.transforms import apply_transform, is_rigid
 
 ArrayLike = np.ndarray | torch.Tensor
@@ -50,7 +51,7 @@ def _transform(T: ArrayLike) -> np.ndarray:
     """The ground-truth 4x4 as float64, checked to be a rigid transform."""
     arr = T.detach().cpu().numpy() if isinstance(T, torch.Tensor) else np.asarray(T)
     arr = arr.astype(np.float64)
-    if not is_rigid(arr, tol=1e-3):
+    if not is_rigid(arr, tol=GT_RIGIDITY_TOLERANCE):
         raise ValueError(f"T_target_source must be a finite 4x4 rigid transform, got {arr.tolist()}")
     return arr
 
@@ -61,8 +62,10 @@ def _radius(radius: float) -> float:
     return float(radius)
 
 
-def _memberships(index: ArrayLike, mask: ArrayLike, num_points: int, name: str) -> tuple[np.ndarray, np.ndarray]:
-    """(patch, point) index pairs of the valid entries of an (Ns, K) patch table padded with ``num_points``."""
+def _memberships(index: ArrayLike, mask: ArrayLike, num_points: int,
+                 name: str) -> tuple[np.ndarray, np.ndarray, int]:
+    """(patch, point) index pairs of the valid entries of an (Ns, K) patch table padded with ``num_points``,
+    and Ns."""
     idx = index.detach().cpu().numpy() if isinstance(index, torch.Tensor) else np.asarray(index)
     valid = mask.detach().cpu().numpy() if isinstance(mask, torch.Tensor) else np.asarray(mask)
     if idx.ndim != 2 or valid.shape != idx.shape:
@@ -74,7 +77,7 @@ def _memberships(index: ArrayLike, mask: ArrayLike, num_points: int, name: str) 
     if point.size and (point.min() < 0 or point.max() >= num_points):
         raise ValueError(f"{name}: masked-in entries must index the {num_points} fine points, found "
                          f"{point.min()}..{point.max()}")
-    return patch, point
+    return patch, point, idx.shape[0]
 
 
 def _close_pairs(moved_p: np.ndarray, points_q: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
@@ -101,9 +104,8 @@ def coarse_overlap_targets(fine_p: ArrayLike, fine_q: ArrayLike, patch_idx_p: Ar
     """
     radius = _radius(positive_radius)
     points_p, points_q = _points(fine_p, "fine_p"), _points(fine_q, "fine_q")
-    patch_p, member_p = _memberships(patch_idx_p, mask_p, len(points_p), "patch_idx_p")
-    patch_q, member_q = _memberships(patch_idx_q, mask_q, len(points_q), "patch_idx_q")
-    num_p, num_q = np.shape(patch_idx_p)[0], np.shape(patch_idx_q)[0]
+    patch_p, member_p, num_p = _memberships(patch_idx_p, mask_p, len(points_p), "patch_idx_p")
+    patch_q, member_q, num_q = _memberships(patch_idx_q, mask_q, len(points_q), "patch_idx_q")
     moved = apply_transform(_transform(T), points_p)
     # Only points that belong to some patch can contribute: search among those alone.
     used_p, used_q = np.unique(member_p), np.unique(member_q)

@@ -26,7 +26,7 @@ from flat_ros.model.flat import FLAT
 from flat_ros.registration.flat_registrar import select_device
 from flat_ros.training.distributed import DistContext, init_distributed, shutdown_distributed
 from flat_ros.training.objective import TrainingObjective
-from flat_ros.training.samples import build_pair_dataset
+from flat_ros.training.samples import build_pair_dataset, to_device
 from flat_ros.training.validation import validate
 
 STATE_FILE = "last_state.pt"
@@ -144,6 +144,7 @@ class Trainer:
     def train_step(self, sample: dict[str, Any]) -> dict[str, float]:
         """One optimisation step on one pair (gradients averaged over ranks by DDP)."""
         self.module.train()
+        sample = to_device(sample, self.device)
         self.optimizer.zero_grad(set_to_none=True)
         with torch.autocast(device_type=self.device.type, enabled=self.use_amp):
             losses = self.module(sample)

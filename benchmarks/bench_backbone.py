@@ -1,0 +1,104 @@
+"""KPConv-FPN backbone speed on real indoor clouds, against open3d FPFH features on the same clouds in the same run.
+
+For each distinct indoor cloud of ``../shared/data/real`` (3DMatch fragments, 2.5 cm): preprocessing, the
+neighbour pyramid, the encoder and the decoder of the indoor preset (random, seeded weights: the time does not
+depend on their values; the decoder input stands in for the transformer output), each the median of ``--repeats``
+runs under ``torch.inference_mode()``; then the baseline's FPFH at 5 cm (voxel down-sampling, normals, FPFH),
+exactly as ``FpfhRansacRegistrar`` computes it. Prints a table, the medians, the ratio backbone / FPFH and the
+process's peak resident memory (``resource.getrusage``).
+
+Run: ``.venv/bin/python benchmarks/bench_backbone.py [--preset indoor] [--repeats 3] [--threads 2]``
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from flat_ros.config import load_config
+from flat_ros.geometry.preprocess import preprocess_cloud
+from flat_ros.geometry.pyramid import build_pyramid
+from flat_ros.model.backbone import KPConvFPN
+from flat_ros.registration.baseline import FpfhRansacRegistrar
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
+
+
+def median_seconds(function: Callable[[], Any], repeats: int) -> tuple[float, Any]:
+    """Median wall time of ``repeats`` calls, and the last call's result."""
+    times, result = [], None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        result = function()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times), result
+
+
+def indoor_clouds(real: Path) -> list[tuple[str, np.ndarray]]:
+    """The distinct indoor clouds named by pairs.json, in file order."""
+    pairs = json.loads((real / "pairs.json").read_text())
+    names = dict.fromkeys(p[key] for p in pairs if p["category"].startswith("indoor") for key in ("source", "target"))
+    return [(Path(name).stem, np.load(real / name)) for name in names]
+
+
+def peak_memory_mb() -> float:
+    """Peak resident set size of this process so far (Linux reports kilobytes)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="indoor")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    args = parser.parse_args()
+    if not (REAL / "pairs.json").is_file():
+        print(f"skipped: {REAL} is not present (the benchmark needs the real indoor clouds)")
+        return 0
+    torch.set_num_threads(args.threads)
+    cfg = load_config(args.preset)
+    pre = cfg["preprocessing"]
+    hidden = int(cfg["transformer"]["hidden_dim"])
+    torch.manual_seed(0)
+    model = KPConvFPN(cfg["backbone"], pre, hidden + 1).eval()
+    fpfh = FpfhRansacRegistrar(voxel_size=0.05)
+    memory_before = peak_memory_mb()
+    print(f"preset {args.preset}: {sum(p.numel() for p in model.parameters())} backbone parameters, "
+          f"{args.threads} torch threads, median of {args.repeats} runs, times in ms")
+    header = ("cloud", "points", "superpts", "preproc", "pyramid", "encode", "decode", "backbone", "fpfh5cm", "ratio")
+    print(" ".join(f"{h:>10}" for h in header))
+    rows = []
+    for name, raw in indoor_clouds(REAL):
+        t_pre, cloud = median_seconds(lambda: preprocess_cloud(raw, pre["voxel_size"], pre["max_points"],
+                                                               pre["range_crop"]), args.repeats)
+        t_pyr, pyramid = median_seconds(lambda: build_pyramid(cloud, pre["voxel_size"], pre["num_stages"],
+                                                              pre["radius_factor"], pre["neighbor_limits"]),
+                                        args.repeats)
+        ones = torch.ones(len(cloud), int(cfg["backbone"]["input_dim"]))
+        coarse = torch.randn(len(pyramid.points[-1]), hidden + 1)
+        with torch.inference_mode():
+            t_enc, encoded = median_seconds(lambda: model.encode(ones, pyramid), args.repeats)
+            t_dec, _ = median_seconds(lambda: model.decode(coarse, encoded, pyramid), args.repeats)
+        t_fpfh, _ = median_seconds(lambda: fpfh._features(raw.astype(np.float64)), args.repeats)
+        total = t_pre + t_pyr + t_enc + t_dec
+        rows.append((t_pre, t_pyr, t_enc, t_dec, total, t_fpfh))
+        cells = [name, len(cloud), len(pyramid.points[-1])] + [f"{1000 * t:.1f}" for t in rows[-1]]
+        print(" ".join(f"{c:>10}" for c in cells) + f" {total / t_fpfh:>10.2f}")
+    medians = [statistics.median(column) for column in zip(*rows)]
+    print(" ".join(f"{c:>10}" for c in ["median", "", ""] + [f"{1000 * t:.1f}" for t in medians])
+          + f" {medians[4] / medians[5]:>10.2f}")
+    print(f"backbone per cloud (median): {1000 * medians[4]:.0f} ms; FPFH at 5 cm: {1000 * medians[5]:.0f} ms; "
+          f"ratio backbone / FPFH = {medians[4] / medians[5]:.2f}")
+    print(f"peak RSS: {peak_memory_mb():.0f} MB (after imports and model construction: {memory_before:.0f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

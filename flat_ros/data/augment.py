@@ -1,0 +1,74 @@
+"""The paper's training augmentations, applied to a pair while keeping ``T_target_source`` exact.
+
+Indoor (3DMatch): a full random rotation of one of the two clouds and +-2.5 mm noise. Outdoor (KITTI): +-5 mm noise,
+one scale factor in [0.8, 1.2] and one shift of up to 2 m per axis applied to both clouds. Noise is uniform per
+coordinate (the GeoTransformer convention, (rand - 0.5) * 2 * amplitude); it does not touch the ground truth.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from flat_ros.geometry.transforms import random_rotation
+
+
+@dataclass(frozen=True)
+class Augmentation:
+    """Random pair augmentation; ``__call__`` returns new (source, target, T_target_source) with T kept consistent.
+
+    If ``target = R source + t`` before, then after a rotation Q of one cloud, a common scale s and a common shift c
+    the returned transform satisfies ``target' = R' source' + t'`` exactly: rotating the target gives (QR, Qt),
+    rotating the source gives (RQ^T, t); scaling and shifting both gives (R, s t + c - R c).
+    """
+
+    rotate_one: bool = False
+    noise_amplitude: float = 0.0
+    scale_range: tuple[float, float] = (1.0, 1.0)
+    max_shift: float = 0.0
+
+    def __post_init__(self) -> None:
+        lo, hi = self.scale_range
+        if not 0.0 < lo <= hi:
+            raise ValueError(f"Augmentation: scale_range must satisfy 0 < lo <= hi, got {self.scale_range}")
+        if self.noise_amplitude < 0 or self.max_shift < 0:
+            raise ValueError(f"Augmentation: noise_amplitude and max_shift must be >= 0, got "
+                             f"{self.noise_amplitude}, {self.max_shift}")
+
+    def __call__(self, source: np.ndarray, target: np.ndarray, T_target_source: np.ndarray,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        source = np.asarray(source, dtype=np.float64)
+        target = np.asarray(target, dtype=np.float64)
+        R = np.asarray(T_target_source, dtype=np.float64)[:3, :3].copy()
+        t = np.asarray(T_target_source, dtype=np.float64)[:3, 3].copy()
+        if self.rotate_one:
+            Q = random_rotation(rng)
+            if rng.random() < 0.5:
+                source = source @ Q.T
+                R = R @ Q.T
+            else:
+                target = target @ Q.T
+                R, t = Q @ R, Q @ t
+        scale = rng.uniform(*self.scale_range)
+        shift = rng.uniform(-self.max_shift, self.max_shift, 3)
+        source = source * scale + shift
+        target = target * scale + shift
+        t = scale * t + shift - R @ shift
+        if self.noise_amplitude > 0:
+            source = source + rng.uniform(-self.noise_amplitude, self.noise_amplitude, source.shape)
+            target = target + rng.uniform(-self.noise_amplitude, self.noise_amplitude, target.shape)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, t
+        return source.astype(np.float32), target.astype(np.float32), T
+
+
+INDOOR_AUGMENTATION = Augmentation(rotate_one=True, noise_amplitude=0.0025)
+OUTDOOR_AUGMENTATION = Augmentation(noise_amplitude=0.005, scale_range=(0.8, 1.2), max_shift=2.0)
+
+
+def augmentation_for(kind: str) -> Augmentation:
+    """The paper's augmentation for 'indoor' or 'outdoor' pairs."""
+    table = {"indoor": INDOOR_AUGMENTATION, "outdoor": OUTDOOR_AUGMENTATION}
+    if kind not in table:
+        raise ValueError(f"augmentation_for: kind must be 'indoor' or 'outdoor', got {kind!r}")
+    return table[kind]

@@ -1,0 +1,39 @@
+"""Robust transform estimation from learned correspondences: the two estimators of FLAT_SPEC item 9 behind one
+call, so the registrar, validation and benchmarks pick them by the preset's ``estimation.method``."""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from flat_ros.registration.lgr import local_to_global
+from flat_ros.registration.ransac import ransac_correspondences
+from flat_ros.registration.result import Correspondences
+
+ESTIMATORS = ("lgr", "ransac")
+
+
+def estimate_transform(corr: Correspondences, patch_index: np.ndarray, cfg: dict[str, Any],
+                       seed: int = 0) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """(T_target_source, inlier mask, inlier RMSE) or None when there are too few consistent correspondences.
+
+    ``cfg`` is the preset's ``estimation`` section; an estimate with fewer than 3 inliers counts as a failure.
+    """
+    method = cfg["method"]
+    if method not in ESTIMATORS:
+        raise ValueError(f"estimation.method must be one of {ESTIMATORS}, got '{method}'")
+    if len(corr) < 3:
+        return None
+    if method == "lgr":
+        T, inliers = local_to_global(corr.source, corr.target, corr.scores, patch_index,
+                                     float(cfg["acceptance_radius"]), int(cfg["lgr_rounds"]),
+                                     int(cfg["lgr_min_correspondences"]))
+    else:
+        T, inliers = ransac_correspondences(corr.source, corr.target, float(cfg["ransac_distance"]),
+                                            int(cfg["ransac_max_iterations"]), float(cfg["ransac_confidence"]),
+                                            seed=seed)
+    inliers = np.asarray(inliers, dtype=bool)
+    if inliers.sum() < 3 or not np.isfinite(T).all():
+        return None
+    residual = np.linalg.norm(corr.source[inliers] @ T[:3, :3].T + T[:3, 3] - corr.target[inliers], axis=1)
+    return T, inliers, float(np.sqrt(np.mean(residual ** 2)))

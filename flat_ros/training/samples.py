@@ -1,0 +1,107 @@
+"""Training samples: raw pairs from a data source, augmented and turned into neighbour pyramids inside DataLoader
+worker processes (the geometry is the expensive part of a CPU step, so it overlaps with the network).
+
+Sample ``index`` fixes everything random about it (the simulator seed and the augmentation), so a data stream
+is a pure function of the indices it is asked for.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from flat_ros.data.augment import augment_pair
+from flat_ros.data.datasets import KittiOdometryDataset, PairsDirDataset, ThreeDMatchDataset
+from flat_ros.data.simulator import simulate_pair
+from flat_ros.geometry.preprocess import preprocess_cloud
+from flat_ros.geometry.pyramid import build_pyramid
+
+RawPair = dict[str, Any]
+#: Simulator streams never collide with the seeds of the synthetic test sets (>= 10^6, see BENCHMARKS.md).
+TEST_SEED_START = 1_000_000
+
+
+class PreparedPairs(Dataset):
+    """Pyramids of ``raw(index)`` pairs, augmented with a generator seeded by ``seed`` and the index."""
+
+    def __init__(self, raw: Callable[[int], RawPair], length: int, cfg: dict[str, Any], kind: str, augment: bool,
+                 seed: int) -> None:
+        self.raw = raw
+        self.length = int(length)
+        self.cfg = cfg
+        self.kind = kind
+        self.augment = augment
+        self.seed = int(seed)
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        if not 0 <= index < self.length:
+            raise IndexError(index)
+        pair = self.raw(int(index))
+        source, target = np.asarray(pair["source"]), np.asarray(pair["target"])
+        T = np.asarray(pair["T_target_source"], dtype=np.float64)
+        if self.augment:
+            rng = np.random.default_rng([self.seed, int(index)])
+            source, target, T = augment_pair(source, target, T, self.kind, rng)
+        pre = self.cfg["preprocessing"]
+        crop = pre.get("range_crop")
+        pyramids = []
+        for cloud in (source, target):
+            points = preprocess_cloud(cloud, float(pre["voxel_size"]), int(pre["max_points"]),
+                                      tuple(crop) if crop else None, seed=int(index))
+            pyramids.append(build_pyramid(points, float(pre["voxel_size"]), int(pre["num_stages"]),
+                                          float(pre["radius_factor"]), list(pre["neighbor_limits"])))
+        return {"source": pyramids[0], "target": pyramids[1], "T_target_source": torch.as_tensor(T, dtype=torch.float32),
+                "index": int(index), "id": str(pair.get("id", index)), "category": str(pair["category"])}
+
+
+def _simulator(kind: str, start: int, overlap_range: tuple[float, float]) -> Callable[[int], RawPair]:
+    def raw(index: int) -> RawPair:
+        pair = simulate_pair(kind, start + index, overlap_range)
+        return {"source": pair.source, "target": pair.target, "T_target_source": pair.T_target_source,
+                "id": pair.id, "category": pair.category}
+    return raw
+
+
+def _from_dataset(dataset: Dataset) -> Callable[[int], RawPair]:
+    return lambda index: dataset[index % len(dataset)]
+
+
+def build_pair_dataset(cfg: dict[str, Any], train_cfg: dict[str, Any], split: str) -> PreparedPairs:
+    """The train or val stream described by the ``data`` section of a training config."""
+    data = train_cfg["data"]
+    kind = data["kind"]
+    train = split == "train"
+    steps = int(train_cfg["optim"]["epochs"]) * int(train_cfg["optim"]["steps_per_epoch"])
+    source = data["source"]
+    if source == "simulator":
+        start = int(data["train_seed_start"] if train else data["val_seed_start"])
+        if start + steps * 8 >= TEST_SEED_START and train:
+            raise ValueError("training seeds would reach the synthetic test seeds (>= 1e6)")
+        raw = _simulator(kind, start, tuple(data["overlap_range"]))
+        length = steps * 64 if train else int(data["val_pairs"])
+    else:
+        root = Path(data["data_dir"])
+        if source == "pairs":
+            dataset: Dataset = PairsDirDataset(root / split)
+        elif source == "3dmatch":
+            dataset = ThreeDMatchDataset(root, split, data["metadata"][split], trusted=bool(data.get("trusted")))
+        elif source == "kitti":
+            dataset = KittiOdometryDataset(root, split)
+        else:
+            raise ValueError(f"unknown data source '{source}' (simulator, pairs, 3dmatch, kitti)")
+        raw = _from_dataset(dataset)
+        length = steps * 64 if train else min(len(dataset), int(data["val_pairs"]))
+    return PreparedPairs(raw, length, cfg, kind, augment=train and bool(data.get("augment", True)),
+                         seed=int(train_cfg["seed"]))
+
+
+def to_device(sample: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    """A copy of a prepared sample with its tensors on ``device``."""
+    return {**sample, "source": sample["source"].to(device), "target": sample["target"].to(device),
+            "T_target_source": sample["T_target_source"].to(device)}

@@ -1,0 +1,157 @@
+"""``flat-ros benchmark`` end to end on a tiny pairs directory written from open3d mesh scenes, and on real pairs."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from flat_ros.cli import main
+from flat_ros.evaluation.benchmark import PairSpec, RansacSettings, load_pairs, score_result, summary_markdown
+from flat_ros.evaluation.metrics import registration_rmse, rre_deg, rte
+from flat_ros.geometry.transforms import apply_transform, axis_angle_to_matrix, invert_transform, make_transform
+from flat_ros.registration.result import Correspondences, RegistrationResult
+
+KEYS = {"id", "method", "T_target_source", "seconds", "rre", "rte", "rmse", "success", "inlier_ratio"}
+
+
+def _terrain_mesh(rng: np.random.Generator, size: float = 3.0, cells: int = 60) -> o3d.geometry.TriangleMesh:
+    """A bumpy height field (random Gaussian hills and hollows) as a triangle mesh."""
+    x, y = np.meshgrid(np.linspace(0, size, cells + 1), np.linspace(0, size, cells + 1), indexing="ij")
+    z = np.zeros_like(x)
+    for _ in range(25):
+        centre, width, height = rng.uniform(0, size, 2), rng.uniform(0.1, 0.4), rng.uniform(-0.3, 0.3)
+        z += height * np.exp(-((x - centre[0]) ** 2 + (y - centre[1]) ** 2) / (2 * width ** 2))
+    vertices = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    corner = (np.arange(cells)[:, None] * (cells + 1) + np.arange(cells)[None, :]).ravel()
+    triangles = np.concatenate([np.stack([corner, corner + cells + 1, corner + 1], axis=1),
+                                np.stack([corner + 1, corner + cells + 1, corner + cells + 2], axis=1)])
+    return o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
+
+
+def _scene_points(seed: int, count: int = 12000) -> np.ndarray:
+    """Points sampled uniformly (by area, with our own generator) from a terrain with a few objects on it."""
+    rng = np.random.default_rng(seed)
+    scene = _terrain_mesh(rng)
+    for mesh, offset in ((o3d.geometry.TriangleMesh.create_box(0.4, 0.3, 0.5), (0.5, 0.6, 0.2)),
+                         (o3d.geometry.TriangleMesh.create_cylinder(0.1, 0.6), (2.0, 2.2, 0.4)),
+                         (o3d.geometry.TriangleMesh.create_sphere(0.2), (1.4, 1.0, 0.4))):
+        scene += mesh.translate(offset)
+    corners = np.asarray(scene.vertices)[np.asarray(scene.triangles)]            # (T, 3, 3)
+    areas = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    chosen = corners[rng.choice(len(corners), size=count, p=areas / areas.sum())]
+    u, v = rng.random((2, count, 1))
+    flip = (u + v) > 1
+    u, v = np.where(flip, 1 - u, u), np.where(flip, 1 - v, v)
+    return chosen[:, 0] + u * (chosen[:, 1] - chosen[:, 0]) + v * (chosen[:, 2] - chosen[:, 0])
+
+
+def _write_pairs(directory: Path) -> dict[str, np.ndarray]:
+    """Two pairs from overlapping crops of one scene: a small motion (ICP can solve it) and a large one."""
+    points = _scene_points(0)
+    crops = {"a": points[points[:, 0] < 2.2], "b": points[points[:, 0] > 0.8]}
+    (directory / "clouds").mkdir()
+    motions = {"small": make_transform(axis_angle_to_matrix(np.array([0.0, 0.0, 0.05])), np.array([0.04, 0, 0])),
+               "large": make_transform(axis_angle_to_matrix(np.array([0.3, -0.2, 2.0])), np.array([1.0, -2.0, 0.5]))}
+    entries, truth = [], {}
+    for name, motion in motions.items():
+        # the source is expressed in a sensor frame moved by ``motion``; the target stays in the scene frame
+        source = apply_transform(invert_transform(motion), crops["a"]).astype(np.float32)
+        np.save(directory / "clouds" / f"{name}_source.npy", source)
+        np.save(directory / "clouds" / f"{name}_target.npy", crops["b"].astype(np.float32))
+        entries.append({"id": name, "category": "indoor-synthetic", "source": f"clouds/{name}_source.npy",
+                        "target": f"clouds/{name}_target.npy", "T_target_source": motion.tolist()})
+        truth[name] = motion
+    (directory / "pairs.json").write_text(json.dumps(entries))
+    return truth
+
+
+def test_benchmark_fpfh_with_baselines_writes_records(tmp_path, capsys):
+    truth = _write_pairs(tmp_path)
+    out = tmp_path / "records.json"
+    code = main(["benchmark", str(tmp_path), "--preset", "indoor", "--method", "fpfh_ransac", "--baselines",
+                 "--out", str(out)])
+    printed = capsys.readouterr().out
+    assert code == 0
+    assert "| fpfh_ransac | 2 |" in printed and "| icp | 2 |" in printed and "### Per category" in printed
+    records = json.loads(out.read_text())
+    expected = [("large", "fpfh_ransac"), ("large", "icp"), ("small", "fpfh_ransac"), ("small", "icp")]
+    assert sorted((r["id"], r["method"]) for r in records) == expected
+    source = {name: np.load(tmp_path / "clouds" / f"{name}_source.npy").astype(float) for name in truth}
+    for record in records:
+        assert KEYS <= record.keys()
+        T = np.asarray(record["T_target_source"])
+        T_gt = truth[record["id"]]
+        assert T.shape == (4, 4) and record["seconds"] > 0
+        assert record["rre"] == pytest.approx(rre_deg(T, T_gt), abs=1e-6)
+        assert record["rte"] == pytest.approx(rte(T, T_gt), abs=1e-6)
+        assert record["rmse"] == pytest.approx(registration_rmse(T, T_gt, source[record["id"]]), abs=1e-6)
+        assert record["success"] == (record["rmse"] < 0.2)
+    by_key = {(r["id"], r["method"]): r for r in records}
+    assert by_key[("small", "fpfh_ransac")]["success"] and by_key[("large", "fpfh_ransac")]["success"]
+    assert by_key[("large", "fpfh_ransac")]["inlier_ratio"] > 0.5
+    assert by_key[("small", "icp")]["success"] and not by_key[("large", "icp")]["success"]
+    assert by_key[("small", "icp")]["inlier_ratio"] is None
+
+
+def test_sampled_scores_of_putative_correspondences():
+    """Top-k by score: good matches score high, so small budgets have higher IR and still register."""
+    rng = np.random.default_rng(0)
+    T_gt = make_transform(axis_angle_to_matrix(np.array([0.1, 0.4, -0.3])), np.array([0.5, 0.2, -0.1]))
+    source = rng.uniform(-2, 2, size=(3000, 3))
+    target = apply_transform(T_gt, source) + rng.normal(scale=0.01, size=source.shape)
+    scores = rng.uniform(0.5, 1.0, size=len(source))
+    outliers = rng.random(len(source)) < 0.7
+    target[outliers] = rng.uniform(-2, 2, size=(outliers.sum(), 3))
+    scores[outliers] = rng.uniform(0.0, 0.6, size=outliers.sum())
+    result = RegistrationResult(T_target_source=T_gt, correspondences=Correspondences(source, target, scores),
+                                inlier_mask=~outliers, inlier_rmse=0.01, timings={"all": 1.0}, device="cpu",
+                                method="flat")
+    pair = PairSpec("synthetic", "indoor-synthetic", Path("s.npy"), Path("t.npy"), T_gt)
+    record = score_result(pair, source, result, 1.0, samples=(2500, 250),
+                          ransac=RansacSettings(0.05, 5000, 0.999))
+    assert record.inlier_ratio == pytest.approx(np.mean(~outliers), abs=0.01)
+    ir_many, ok_many = record.sampled[2500]
+    ir_few, ok_few = record.sampled[250]
+    assert ir_few > 0.9 > ir_many > record.inlier_ratio
+    assert ok_few and ok_many and record.success
+    failed = score_result(pair, source, RegistrationResult.failed("no matches", "flat"), 0.5,
+                          samples=(2500, 250), ransac=RansacSettings(0.05, 5000, 0.999))
+    assert failed.inlier_ratio == 0.0 and failed.sampled == {2500: (0.0, False), 250: (0.0, False)}
+    assert not failed.success and failed.status == "failed"
+    table = summary_markdown([record, failed], "synthetic", samples=(2500, 250))
+    assert "| flat | 2 | " in table and "| flat | RR (%) | 50.0 | 50.0 |" in table
+    assert f"| flat | IR (%) | {50 * ir_many:.1f} | {50 * ir_few:.1f} |" in table
+
+
+def test_load_pairs_reports_bad_entries(tmp_path):
+    (tmp_path / "pairs.json").write_text(json.dumps([{"id": "x", "category": "indoor", "source": "a.npy"}]))
+    with pytest.raises(ValueError, match="needs the keys"):
+        load_pairs(tmp_path)
+    np.save(tmp_path / "a.npy", np.zeros((5, 3), dtype=np.float32))
+    entry = {"id": "x", "category": "indoor", "source": "a.npy", "target": "missing.npy",
+             "T_target_source": np.eye(4).tolist()}
+    (tmp_path / "pairs.json").write_text(json.dumps([entry]))
+    with pytest.raises(FileNotFoundError, match="missing.npy"):
+        load_pairs(tmp_path)
+    entry.update(target="a.npy", T_target_source=(2 * np.eye(4)).tolist())
+    (tmp_path / "pairs.json").write_text(json.dumps([entry]))
+    with pytest.raises(ValueError, match="rigid"):
+        load_pairs(tmp_path)
+
+
+def test_benchmark_on_real_pairs_with_fpfh(real_pairs_dir, tmp_path, capsys):
+    out = tmp_path / "real.json"
+    assert main(["benchmark", str(real_pairs_dir), "--method", "fpfh_ransac", "--limit", "2",
+                 "--out", str(out)]) == 0
+    assert "| fpfh_ransac | 2 |" in capsys.readouterr().out
+    pairs = {pair.id: pair for pair in load_pairs(real_pairs_dir, limit=2)}
+    records = json.loads(out.read_text())
+    assert len(records) == 2
+    for record in records:
+        T = np.asarray(record["T_target_source"])
+        assert record["rre"] == pytest.approx(rre_deg(T, pairs[record["id"]].T_target_source), abs=1e-6)
+        assert record["success"] == (record["rmse"] < 0.2)
+        assert 0.0 <= record["inlier_ratio"] <= 1.0
