@@ -4,8 +4,8 @@ For each distinct indoor cloud of ``../shared/data/real`` (3DMatch fragments, 2.
 neighbour pyramid, the encoder and the decoder of the indoor preset (random, seeded weights: the time does not
 depend on their values; the decoder input stands in for the transformer output), each the median of ``--repeats``
 runs under ``torch.inference_mode()``; then the baseline's FPFH at 5 cm (voxel down-sampling, normals, FPFH),
-exactly as ``FpfhRansacRegistrar`` computes it. Prints a table, the medians, the ratio backbone / FPFH and the
-process's peak resident memory (``resource.getrusage``).
+exactly as ``FpfhRansacRegistrar`` computes it. Prints a table (wall ms per step; backbone and FPFH also as process
+CPU ms), the medians, the ratio backbone / FPFH and the process's peak resident memory (``resource.getrusage``).
 
 Run: ``.venv/bin/python benchmarks/bench_backbone.py [--preset indoor] [--repeats 3] [--threads 2]``
 """
@@ -31,14 +31,19 @@ from flat_ros.registration.baseline import FpfhRansacRegistrar
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 
 
-def median_seconds(function: Callable[[], Any], repeats: int) -> tuple[float, Any]:
-    """Median wall time of ``repeats`` calls, and the last call's result."""
-    times, result = [], None
+def median_seconds(function: Callable[[], Any], repeats: int) -> tuple[float, float, Any]:
+    """Median wall time and median process CPU time (all threads) of ``repeats`` calls, and the last result.
+
+    CPU time is reported next to wall time because the benchmark machine is shared: when other jobs take the cores,
+    wall time grows while CPU time stays close to the work actually done.
+    """
+    walls, cpus, result = [], [], None
     for _ in range(repeats):
-        start = time.perf_counter()
+        wall, cpu = time.perf_counter(), time.process_time()
         result = function()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times), result
+        walls.append(time.perf_counter() - wall)
+        cpus.append(time.process_time() - cpu)
+    return statistics.median(walls), statistics.median(cpus), result
 
 
 def indoor_clouds(real: Path) -> list[tuple[str, np.ndarray]]:
@@ -72,30 +77,32 @@ def main() -> int:
     memory_before = peak_memory_mb()
     print(f"preset {args.preset}: {sum(p.numel() for p in model.parameters())} backbone parameters, "
           f"{args.threads} torch threads, median of {args.repeats} runs, times in ms")
-    header = ("cloud", "points", "superpts", "preproc", "pyramid", "encode", "decode", "backbone", "fpfh5cm", "ratio")
+    header = ("cloud", "points", "superpts", "preproc", "pyramid", "encode", "decode", "backbone", "bb_cpu",
+              "fpfh5cm", "fpfh_cpu", "ratio")
     print(" ".join(f"{h:>10}" for h in header))
     rows = []
     for name, raw in indoor_clouds(REAL):
-        t_pre, cloud = median_seconds(lambda: preprocess_cloud(raw, pre["voxel_size"], pre["max_points"],
-                                                               pre["range_crop"]), args.repeats)
-        t_pyr, pyramid = median_seconds(lambda: build_pyramid(cloud, pre["voxel_size"], pre["num_stages"],
-                                                              pre["radius_factor"], pre["neighbor_limits"]),
-                                        args.repeats)
+        t_pre, c_pre, cloud = median_seconds(lambda: preprocess_cloud(raw, pre["voxel_size"], pre["max_points"],
+                                                                      pre["range_crop"]), args.repeats)
+        t_pyr, c_pyr, pyramid = median_seconds(lambda: build_pyramid(cloud, pre["voxel_size"], pre["num_stages"],
+                                                                     pre["radius_factor"], pre["neighbor_limits"]),
+                                               args.repeats)
         ones = torch.ones(len(cloud), int(cfg["backbone"]["input_dim"]))
         coarse = torch.randn(len(pyramid.points[-1]), hidden + 1)
         with torch.inference_mode():
-            t_enc, encoded = median_seconds(lambda: model.encode(ones, pyramid), args.repeats)
-            t_dec, _ = median_seconds(lambda: model.decode(coarse, encoded, pyramid), args.repeats)
-        t_fpfh, _ = median_seconds(lambda: fpfh._features(raw.astype(np.float64)), args.repeats)
-        total = t_pre + t_pyr + t_enc + t_dec
-        rows.append((t_pre, t_pyr, t_enc, t_dec, total, t_fpfh))
+            t_enc, c_enc, encoded = median_seconds(lambda: model.encode(ones, pyramid), args.repeats)
+            t_dec, c_dec, _ = median_seconds(lambda: model.decode(coarse, encoded, pyramid), args.repeats)
+        t_fpfh, c_fpfh, _ = median_seconds(lambda: fpfh._features(raw.astype(np.float64)), args.repeats)
+        total, total_cpu = t_pre + t_pyr + t_enc + t_dec, c_pre + c_pyr + c_enc + c_dec
+        rows.append((t_pre, t_pyr, t_enc, t_dec, total, total_cpu, t_fpfh, c_fpfh))
         cells = [name, len(cloud), len(pyramid.points[-1])] + [f"{1000 * t:.1f}" for t in rows[-1]]
         print(" ".join(f"{c:>10}" for c in cells) + f" {total / t_fpfh:>10.2f}")
     medians = [statistics.median(column) for column in zip(*rows)]
     print(" ".join(f"{c:>10}" for c in ["median", "", ""] + [f"{1000 * t:.1f}" for t in medians])
-          + f" {medians[4] / medians[5]:>10.2f}")
-    print(f"backbone per cloud (median): {1000 * medians[4]:.0f} ms; FPFH at 5 cm: {1000 * medians[5]:.0f} ms; "
-          f"ratio backbone / FPFH = {medians[4] / medians[5]:.2f}")
+          + f" {medians[4] / medians[6]:>10.2f}")
+    print(f"backbone per cloud (median): {1000 * medians[4]:.0f} ms wall, {1000 * medians[5]:.0f} ms CPU; "
+          f"FPFH at 5 cm: {1000 * medians[6]:.0f} ms wall, {1000 * medians[7]:.0f} ms CPU; "
+          f"ratio backbone / FPFH = {medians[4] / medians[6]:.2f} (wall), {medians[5] / medians[7]:.2f} (CPU)")
     print(f"peak RSS: {peak_memory_mb():.0f} MB (after imports and model construction: {memory_before:.0f} MB)")
     return 0
 

@@ -1,16 +1,17 @@
 # FLAT preset for outdoor spinning-LiDAR scans (KITTI-like). Every hyper-parameter of the model lives here.
-# This is the compact CPU variant (fewer channels, every module of the paper kept); config/outdoor_paper.yaml
+# This is the compact CPU variant (fewer channels; the input is voxelised at the fine-matching resolution
+# so the finest encoder stage of the paper network is dropped; every module of the paper kept); config/outdoor_paper.yaml
 # holds the paper-sized network for users with GPUs.
 preset: outdoor
 weights: outdoor.safetensors        # resolved inside flat_ros/weights/ unless absolute; null = untrained
 preprocessing:
-  voxel_size: 0.3                  # input voxel v (m)
-  max_points: 30000                # cap after voxelisation (random subset, seeded)
+  voxel_size: 0.6   # input voxel v (m); paper: 0.3 m with one more stage
+  max_points: 20000                # cap after voxelisation (random subset, seeded)
   min_points: 100                  # fewer finite points than this: registration fails with a reason
   range_crop: [1.5, 60.0]           # [min_range, max_range] in metres from the sensor, or null
-  num_stages: 5                    # pyramid stages: superpoints at v * 2^(S-1) = 4.8 m
+  num_stages: 4   # pyramid stages: superpoints at v * 2^(S-1) = 4.8 m
   radius_factor: 4.25              # r_s = radius_factor * v * 2^(s-1)
-  neighbor_limits: [40, 40, 40, 40, 40]   # per-stage neighbour caps (80th percentile on training data)
+  neighbor_limits: [58, 58, 55, 58]   # per-stage neighbour caps: 80th percentile on simulator pairs (seeds 200000-200005)
 backbone:
   input_dim: 1                     # constant 1 feature per point, as in GeoTransformer
   init_dim: 32                     # paper: 64
@@ -19,7 +20,7 @@ backbone:
   group_norm: 8                    # paper: 32
   coarse_dim: 256                  # encoder output width at the superpoints (paper: 1024)
   fine_dim: 32                     # decoder output width (paper: 32)
-  fine_stage: 1                    # 0-based pyramid stage of the fine points (1 = 0.6 m)
+  fine_stage: 0   # 0-based pyramid stage of the fine points (0 = 0.6 m, as GeoTransformer)
 transformer:
   hidden_dim: 128                  # b (paper: 256)
   num_heads: 4
@@ -28,7 +29,7 @@ transformer:
   sigma_a: 15.0                    # angle embedding scale (degrees)
   angle_k: 3                       # triplet neighbours in self-attention
   embedding_table_size: 512        # 1-D lookup table resolution for Linear(sinusoid(x))
-  embedding_dim: 32                # width of the geometric embeddings r (self and cross; a bottleneck, then W_P / W^R)
+  embedding_dim: 16                # width of the geometric embeddings r (self and cross; a bottleneck, then W_P / W^R)
 cross_geometry:
   num_neighbors: 10                # k neighbours for the local covariance
   neighbor_radius: 14.4            # ball radius r (m)

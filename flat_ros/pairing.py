@@ -61,6 +61,7 @@ class Job:
     mode: str
     world_T_keyframe: np.ndarray | None = None
     initial_guess: np.ndarray | None = None
+    finished: bool = False
     _shared: "_SharedTarget | None" = field(default=None, repr=False)
 
     @property
@@ -171,6 +172,10 @@ def admit_points(points: np.ndarray, min_points: int, max_points: int,
     return arr, "", False
 
 
+Pair = tuple[StampedCloud, StampedCloud]
+Drop = tuple[StampedCloud, str]
+
+
 class ApproximateTimePairer:
     """Pair each source with the nearest waiting target within a tolerance, one to one, as soon as one exists.
 
@@ -200,9 +205,9 @@ class ApproximateTimePairer:
             raise ValueError(f"sync tolerance must be >= 0 s, got {value}")
         self._tolerance_ns = int(round(value * 1e9))
 
-    def add(self, cloud: StampedCloud) -> tuple[list[tuple[StampedCloud, StampedCloud]], list[tuple[StampedCloud, str]]]:
+    def add(self, cloud: StampedCloud) -> tuple[list[Pair], list[Drop]]:
         """Queue one cloud; return the pairs it completed and the clouds dropped (with reasons) on the way."""
-        drops: list[tuple[StampedCloud, str]] = []
+        drops: list[Drop] = []
         queue = self.queues[cloud.role]
         if len(queue) >= self.queue_size:
             drops.append((queue.popleft(), QUEUE_FULL))
@@ -212,7 +217,7 @@ class ApproximateTimePairer:
         self._prune_targets(drops)
         return pairs, drops
 
-    def _match(self, drops: list[tuple[StampedCloud, str]]) -> list[tuple[StampedCloud, StampedCloud]]:
+    def _match(self, drops: list[Drop]) -> list[Pair]:
         sources, targets = self.queues[SOURCE], self.queues[TARGET]
         pairs = []
         while sources:
@@ -235,7 +240,7 @@ class ApproximateTimePairer:
             drops.append((sources.popleft(), NO_PARTNER))
         return pairs
 
-    def _prune_targets(self, drops: list[tuple[StampedCloud, str]]) -> None:
+    def _prune_targets(self, drops: list[Drop]) -> None:
         """Drop targets too old for every waiting and every future source."""
         sources, targets = self.queues[SOURCE], self.queues[TARGET]
         horizon = sources[0].stamp_ns if sources else self.latest[SOURCE]
@@ -434,6 +439,9 @@ class PairingEngine:
     def finish(self, job: Job, T_target_source: np.ndarray, accepted: bool) -> np.ndarray | None:
         """Record a processed job; in sequential mode return the scan's accumulated pose when it was accepted."""
         with self._lock:
+            if job.finished:
+                raise ValueError("this job was already finished")
+            job.finished = True
             self._in_flight -= 1
             self._ledger.settle(SOURCE, REGISTERED)
             if self.mode == "pair":
@@ -499,4 +507,3 @@ class PairingEngine:
         """Whether sequential mode holds a keyframe (False in the other modes)."""
         with self._lock:
             return self._seq.keyframe is not None
-

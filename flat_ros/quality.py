@@ -6,7 +6,8 @@ exposes as a live parameter. The verdict always carries the reason, so that reje
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from collections import Counter
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -118,6 +119,35 @@ def assess(result: RegistrationResult, thresholds: QualityThresholds) -> Quality
                          failed_checks=tuple(name for name, _ in failures), inliers=result.inliers,
                          inlier_ratio=float(result.inlier_ratio), rmse=rmse, confidence=float(result.confidence),
                          fitness=fitness, icp_translation=icp_t, icp_rotation_deg=icp_r, degeneracy=degenerate)
+
+
+@dataclass
+class VerdictTally:
+    """Accepted and rejected counts, the current streaks, and how often each check rejected a result."""
+
+    accepted: int = 0
+    rejected: int = 0
+    accept_streak: int = 0
+    reject_streak: int = 0
+    rejected_by: Counter[str] = field(default_factory=Counter)
+
+    def record(self, report: QualityReport) -> None:
+        """Count one verdict."""
+        if report.accepted:
+            self.accepted += 1
+            self.accept_streak += 1
+            self.reject_streak = 0
+        else:
+            self.rejected += 1
+            self.reject_streak += 1
+            self.accept_streak = 0
+            self.rejected_by.update(report.failed_checks)
+
+    def as_dict(self) -> dict[str, int]:
+        """Flat counters (``rejected_by_<check>`` per check that fired)."""
+        return {"accepted_total": self.accepted, "rejected_total": self.rejected,
+                "accept_streak": self.accept_streak, "reject_streak": self.reject_streak,
+                **{f"rejected_by_{k}": v for k, v in sorted(self.rejected_by.items())}}
 
 
 def publishable_covariance(covariance: np.ndarray | None, accepted: bool) -> np.ndarray:

@@ -16,7 +16,7 @@ import numpy as np
 import open3d as o3d
 
 from flat_ros.geometry.transforms import (apply_transform, axis_angle_to_matrix, invert_transform, make_transform,
-                                         rotation_error_deg, translation_error)
+                                          rotation_error_deg, translation_error)
 
 # FPFH+RANSAC on this room lands within about 3 degrees and 10 cm; a wrong convention (the inverse transform,
 # another pair's pose) misses by tens of degrees or centimetres.
@@ -128,6 +128,7 @@ class NodeHarness:
         self.probe = rclpy.create_node("probe", context=context, namespace=self.NAMESPACE)
         self._lock = threading.Lock()
         self.received: dict[str, list[Any]] = defaultdict(list)
+        self.arrivals_ns: dict[str, list[int]] = defaultdict(list)  # wall-clock arrival time of each message
         outputs = {"pose": PoseStamped, "pose_with_covariance": PoseWithCovarianceStamped,
                    "transform": TransformStamped, "correspondences": PointCloud2, "quality": DiagnosticArray,
                    "accumulated_pose": PoseStamped}
@@ -145,8 +146,10 @@ class NodeHarness:
 
     def _recorder(self, name: str) -> Callable[[Any], None]:
         def record(msg: Any) -> None:
+            arrived_ns = time.time_ns()
             with self._lock:
                 self.received[name].append(msg)
+                self.arrivals_ns[name].append(arrived_ns)
         return record
 
     def messages(self, name: str) -> list[Any]:

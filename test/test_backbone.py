@@ -46,7 +46,8 @@ def build(cfg: dict, decoder_input_dim: int) -> KPConvFPN:
     return KPConvFPN(cfg["backbone"], cfg["preprocessing"], decoder_input_dim)
 
 
-@pytest.mark.parametrize("preset, extent, count", [("indoor", 1.2, 2500), ("outdoor", 30.0, 1500)])
+@pytest.mark.parametrize("preset, extent, count", [("indoor", 1.2, 2500), ("outdoor", 30.0, 1500),
+                                                   ("indoor_paper", 1.2, 2500), ("outdoor_paper", 30.0, 1500)])
 def test_shapes_for_presets(preset: str, extent: float, count: int) -> None:
     cfg = load_config(preset)
     pyramid = preset_pyramid(cfg, extent, count)
@@ -177,17 +178,32 @@ def test_gradients_reach_every_parameter(indoor: tuple[dict, Pyramid]) -> None:
     assert not silent, f"no gradient reaches {silent}"
 
 
+def test_single_point_cloud_gives_finite_output(indoor: tuple[dict, Pyramid]) -> None:
+    cfg, _ = indoor
+    pre = cfg["preprocessing"]
+    pyramid = build_pyramid(np.array([[0.5, 0.5, 0.5]]), pre["voxel_size"], pre["num_stages"],
+                            pre["radius_factor"], pre["neighbor_limits"])
+    model = build(cfg, 9).eval()
+    with torch.inference_mode():
+        encoded = model.encode(torch.ones(1, 1), pyramid)
+        feats, scores = model.decode(torch.randn(1, 9), encoded, pyramid)
+    assert feats.shape == (1, cfg["backbone"]["fine_dim"]) and scores.shape == (1,)
+    assert all(torch.isfinite(f).all() for f in encoded) and torch.isfinite(feats).all()
+    assert 0 <= float(scores) <= 1
+
+
 def test_bad_configuration_and_inputs(indoor: tuple[dict, Pyramid]) -> None:
     cfg, pyramid = indoor
     with pytest.raises(ValueError, match="group_norm"):
         KPConvFPN(cfg["backbone"] | {"group_norm": 7}, cfg["preprocessing"], 9)
+    stages = cfg["preprocessing"]["num_stages"]
     with pytest.raises(ValueError, match="fine_stage"):
-        KPConvFPN(cfg["backbone"] | {"fine_stage": 3}, cfg["preprocessing"], 9)
+        KPConvFPN(cfg["backbone"] | {"fine_stage": stages - 1}, cfg["preprocessing"], 9)
     model = build(cfg, 9)
     with pytest.raises(ValueError, match="encoder input"):
         model.encode(torch.ones(len(pyramid.points[0]), 2), pyramid)
-    short = Pyramid(pyramid.points[:3], pyramid.neighbors[:3], pyramid.subsampling[:2], pyramid.upsampling[:2])
-    with pytest.raises(ValueError, match="4-stage pyramid"):
+    short = Pyramid(pyramid.points[:-1], pyramid.neighbors[:-1], pyramid.subsampling[:-1], pyramid.upsampling[:-1])
+    with pytest.raises(ValueError, match=f"{stages}-stage pyramid"):
         model.encode(torch.ones(len(pyramid.points[0]), 1), short)
     with torch.inference_mode():
         encoded = model.encode(torch.ones(len(pyramid.points[0]), 1), pyramid)

@@ -70,8 +70,10 @@ def test_bag_eval_recovers_the_known_poses(drive, tmp_path, capsys):
         assert (tmp_path / "out" / name).read_bytes()[:8] == PNG_MAGIC
 
     with BagReader(summary["output_bag"]) as out_bag:
-        counts = {topic: sum(1 for _ in out_bag.messages([topic])) for topic in out_bag.topics}
-        relative = [m.message for m in out_bag.messages(["/bag_eval/relative"])]
+        skipped: list = []
+        counts = {topic: sum(1 for _ in out_bag.messages([topic], skipped)) for topic in out_bag.topics}
+        relative = [m.message for m in out_bag.messages(["/bag_eval/relative"], skipped)]
+    assert not skipped
     assert counts == {"/bag_eval/correspondences": SCANS - 1, "/bag_eval/estimate": SCANS - 1,
                       "/bag_eval/ground_truth": SCANS, "/bag_eval/relative": SCANS - 1}
     for message, record in zip(relative, records):

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from rosbags.rosbag2 import Writer
+from rosbags.rosbag2 import Reader, Writer
 from scipy.spatial.transform import Rotation
 
 from flat_ros.bags.ground_truth import (GroundTruthSpec, Trajectory, kiss_icp_trajectory, load_ground_truth,
@@ -76,7 +76,7 @@ def test_correspondence_cloud_fields(tmp_path, storage):
     with BagWriter(tmp_path / "bag", storage) as bag:
         bag.write_correspondences("/corr", 5, "target_frame", matches, np.array([True, False, True, True]))
     with BagReader(tmp_path / "bag") as bag:
-        (item,) = list(bag.messages())
+        (item,) = list(bag.messages(None, []))
     fields = read_points(item.message)
     np.testing.assert_allclose(np.stack([fields["x"], fields["y"], fields["z"]], 1), matches.target)
     np.testing.assert_allclose(np.stack([fields["source_x"], fields["source_y"], fields["source_z"]], 1),
@@ -94,7 +94,7 @@ def test_messages_order_is_deterministic_and_the_same_in_both_storages(tmp_path)
                 for topic in ("/z", "/a", "/m"):
                     bag.write_pose(topic, stamp, "world", _pose(stamp, stamp))
         with BagReader(tmp_path / storage) as bag:
-            orders.append([(m.bag_time_ns, m.topic) for m in bag.messages()])
+            orders.append([(m.bag_time_ns, m.topic) for m in bag.messages(None, [])])
     expected = [(t, topic) for t in (1, 2, 3) for topic in ("/a", "/m", "/z")]
     assert orders[0] == expected and orders[1] == expected
 
@@ -193,6 +193,20 @@ def test_undecodable_and_malformed_clouds_are_counted_and_skipped(tmp_path):
     reasons = sequence.skipped_by_reason()
     assert sum(reasons.values()) == 2 and [s.bag_time_ns for s in sequence.skipped] == [2, 3]
     assert any(r.startswith("undecodable") for r in reasons) and any(r.startswith("malformed") for r in reasons)
+
+
+def test_an_undecodable_ground_truth_message_is_counted(tmp_path):
+    store = default_typestore()
+    with BagWriter(tmp_path / "valid") as bag:
+        for i in range(3):
+            bag.write_pose("/gt", i, "world", _pose(0.0, float(i)))
+    with Reader(tmp_path / "valid") as reader, Writer(tmp_path / "bag", version=9) as writer:
+        connection = writer.add_connection("/gt", "geometry_msgs/msg/PoseStamped", typestore=store)
+        for _, stamp, raw in reader.messages():
+            writer.write(connection, stamp, raw[:10] if stamp == 1 else raw)
+    with BagReader(tmp_path / "bag") as bag:
+        trajectory = trajectory_from_bag(bag, "/gt")
+    assert trajectory.skipped == 1 and trajectory.poses[:, 0, 3].tolist() == [0.0, 2.0]
 
 
 def test_pair_policies():
@@ -308,6 +322,11 @@ def test_make_bag_from_a_pairs_directory(tmp_path):
 
 
 def test_make_bag_refuses_bad_input(tmp_path, capsys):
+    (tmp_path / "pairs").mkdir()
+    (tmp_path / "pairs" / "pairs.json").write_text(json.dumps([{"id": "a", "source": "s.npy", "target": "t.npy"}]))
+    assert main(["make-bag", str(tmp_path / "b0"), "--pairs", str(tmp_path / "pairs")]) == 2
+    assert "missing key 'T_target_source'" in capsys.readouterr().err
+    assert not (tmp_path / "b0").exists(), "a failed make-bag leaves no half-written bag behind"
     (tmp_path / "empty_seq" / "velodyne").mkdir(parents=True)
     assert main(["make-bag", str(tmp_path / "b1"), "--kitti", str(tmp_path / "empty_seq")]) == 2
     assert "no velodyne/*.bin scans" in capsys.readouterr().err

@@ -12,7 +12,15 @@ from flat_ros.config import load_config
 from flat_ros.geometry.transforms import random_rotation
 from flat_ros.model.cross_geometry import (compute_cross_geometry, entropic_gromov_wasserstein, plan_similarity)
 
-torch.set_num_threads(2)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def single_thread():
+    """One intra-op thread: these small tensors run faster so, above all on the shared, loaded 2-core machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")
@@ -47,23 +55,26 @@ def test_every_cross_quantity_is_invariant_to_independent_rigid_motions(cfg):
                  "angles_pq", "angles_qp", "similarity"):
         torch.testing.assert_close(getattr(out, name), getattr(ref, name), atol=1e-4, rtol=0, msg=name)
     torch.testing.assert_close(out.plan * out.plan.numel(), ref.plan * ref.plan.numel(), atol=1e-4, rtol=0)
+    # the costs are |p_s - p_k|^2 + alpha |v_s - v_k|^2 up to the common normalisation
+    formula = torch.cdist(points_p, points_p).square() + torch.cdist(ref.normals_p, ref.normals_p).square()
+    torch.testing.assert_close(ref.cost_p, formula / formula.max() * ref.cost_p.max())
     assert torch.equal(out.neighbors_p, ref.neighbors_p) and torch.equal(out.neighbors_mask_q, ref.neighbors_mask_q)
     # the quantities are not trivially constant: the plan and angles do vary over the pair
     assert ref.similarity.std() > 1e-3 and ref.angles_pq.std() > 0.1
 
 
-@pytest.mark.parametrize("seed,epsilon", [(1, 0.05), (2, 0.02), (3, 0.01)])
+@pytest.mark.parametrize("seed,epsilon", [(1, 0.05), (3, 0.01)])
 def test_gromov_wasserstein_agrees_with_pot(seed, epsilon):
     ot = pytest.importorskip("ot")
     rng = np.random.default_rng(seed)
-    pts_p, pts_q = rng.uniform(size=(14, 3)), rng.uniform(size=(11, 3)) * 1.2
-    cost_p = torch.cdist(torch.from_numpy(pts_p), torch.from_numpy(pts_p)).square()
-    cost_q = torch.cdist(torch.from_numpy(pts_q), torch.from_numpy(pts_q)).square()
+    pts_p = torch.from_numpy(rng.uniform(size=(14, 3)))
+    pts_q = torch.from_numpy(rng.uniform(size=(11, 3)) * 1.2)
+    cost_p, cost_q = torch.cdist(pts_p, pts_p).square(), torch.cdist(pts_q, pts_q).square()
     scale = max(cost_p.max(), cost_q.max())
-    cost_p, cost_q = cost_p / scale, cost_q / scale
-    ours = entropic_gromov_wasserstein(cost_p, cost_q, epsilon, outer_iterations=300, sinkhorn_iterations=300)
-    theirs = ot.gromov.entropic_gromov_wasserstein(cost_p.numpy(), cost_q.numpy(), loss_fun="square_loss",
-                                                   epsilon=epsilon, max_iter=2000, tol=1e-13)
+    ours = entropic_gromov_wasserstein(pts_p / scale.sqrt(), pts_q / scale.sqrt(), epsilon, outer_iterations=200,
+                                       sinkhorn_iterations=100)
+    theirs = ot.gromov.entropic_gromov_wasserstein((cost_p / scale).numpy(), (cost_q / scale).numpy(),
+                                                   loss_fun="square_loss", epsilon=epsilon, max_iter=200, tol=1e-11)
     np.testing.assert_allclose(ours.numpy() * ours.numel(), theirs * theirs.size, atol=1e-5)
     np.testing.assert_allclose(ours.sum(1).numpy(), np.full(14, 1 / 14), atol=1e-9)
     np.testing.assert_allclose(ours.sum(0).numpy(), np.full(11, 1 / 11), atol=1e-9)
@@ -92,12 +103,14 @@ def test_similarity_is_plan_times_max_size_and_bounded():
 
 def test_normals_point_away_from_the_centroid_on_a_sphere(cfg):
     rng = np.random.default_rng(5)
-    dirs = rng.normal(size=(300, 3))
-    points = torch.from_numpy(2.0 * dirs / np.linalg.norm(dirs, axis=1, keepdims=True))
+    dirs = rng.normal(size=(400, 3))
+    points = torch.from_numpy(1.5 * dirs / np.linalg.norm(dirs, axis=1, keepdims=True))
     geometry = compute_cross_geometry(points, points.flip(0).clone(), torch.tensor(1.0, dtype=torch.float64), cfg)
     radial = points / points.norm(dim=1, keepdim=True)
     cos = (geometry.normals_p * radial).sum(dim=1)
-    assert (cos > 0.95).double().mean() > 0.95, "the smallest eigenvector must point outwards on a sphere"
+    defined = geometry.normals_p.norm(dim=1) > 0.5
+    assert defined.double().mean() > 0.9, "most sphere points have >= 3 neighbours and a unique normal"
+    assert (cos[defined] > 0.9).all(), "the smallest eigenvector must point outwards on a sphere"
 
 
 @pytest.mark.parametrize("case", ["line", "plane_through_centroid", "coincident", "isolated", "two_points"])

@@ -2,6 +2,8 @@
 refinement with its Gauss-Newton covariance."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import open3d as o3d
 import pytest
@@ -105,6 +107,21 @@ def test_lgr_recovers_the_transform_with_half_outliers():
     assert rotation_error_deg(estimate[:3, :3], T[:3, :3]) < 0.5
     assert translation_error(estimate[:3, 3], T[:3, 3]) < 0.02
     assert inliers.dtype == bool and inliers.shape == truth.shape
+    assert (inliers == truth).mean() > 0.97
+
+
+def test_lgr_far_from_the_origin():
+    """UTM-like coordinates (5e6 m) must not drown 5 cm residuals in rounding."""
+    rng = np.random.default_rng(8)
+    T = _random_transform(rng)
+    source, target, scores, pair_index, truth = _patch_correspondences(rng, T)
+    offset = np.full(3, 5e6)
+    T_far = make_transform(T[:3, :3], T[:3, 3] + offset - T[:3, :3] @ offset)
+    estimate, inliers = local_to_global(source + offset, target + offset, scores, pair_index, 0.05, 5, 3)
+    assert rotation_error_deg(estimate[:3, :3], T_far[:3, :3]) < 0.5
+    # Far from the origin a tiny rotation error moves t a lot; what matters is where the points land.
+    residual = np.linalg.norm(apply_transform(estimate, source[truth] + offset) - (target[truth] + offset), axis=1)
+    assert np.median(residual) < 0.02
     assert (inliers == truth).mean() > 0.97
 
 
@@ -239,3 +256,28 @@ def test_refine_rejects_bad_input(room_pair, refinement_cfg):
     with pytest.raises(ValueError, match="max_iterations"):
         refine(source, target, np.eye(4), "kiss_icp", {k: v for k, v in refinement_cfg.items()
                                                        if k != "max_iterations"})
+
+
+@pytest.mark.parametrize("pair_id, preset, rotvec_deg, shift", [
+    ("3dm_rk_vox_6_5", "indoor", [1.8, 0.0, 2.4], [0.04, -0.03, 0.02]),         # RGB-D fragments, 65% overlap
+    ("koide_hdl32_small_gicp", "outdoor", [0.0, 0.0, 2.0], [0.1, -0.1, 0.0]),  # Velodyne HDL-32 scans
+])
+@pytest.mark.parametrize("method", ["kiss_icp", "open3d"])
+def test_refine_on_real_pairs_returns_to_the_same_alignment(real_pairs_dir, pair_id, preset, rotvec_deg, shift,
+                                                            method):
+    """From a perturbed ground truth, ICP must land where it lands from the ground truth itself (the shared ground
+    truth is good to a few centimetres only, so ICP from it is the reference)."""
+    pair = next(p for p in json.loads((real_pairs_dir / "pairs.json").read_text()) if p["id"] == pair_id)
+    source = np.load(real_pairs_dir / pair["source"])
+    target = np.load(real_pairs_dir / pair["target"])
+    T = np.asarray(pair["T_target_source"])
+    cfg = load_config(preset)["refinement"]
+    perturbation = make_transform(axis_angle_to_matrix(np.radians(rotvec_deg)), np.asarray(shift))
+    reference = refine(source, target, T, method, cfg)
+    info = refine(source, target, perturbation @ T, method, cfg)
+    displacement = np.linalg.norm(apply_transform(info.T_after, source) - apply_transform(reference.T_after, source),
+                                  axis=1)
+    assert displacement.max() < 0.01
+    assert info.fitness > 0.8
+    _assert_valid_covariance(info.covariance)
+    assert np.diag(info.covariance).max() < 1e-3      # well-constrained scenes: nothing near the cap

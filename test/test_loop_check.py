@@ -119,6 +119,9 @@ def test_loop_check_from_a_candidates_file(loop_drive, tmp_path, capsys):
     assert [(d["target_index"], d["source_index"]) for d in decisions] == revisits + far
     assert [d["true_loop"] for d in decisions] == [True] * 3 + [False] * 3
     good = [d["accepted"] and d["true_loop"] and d["correct_transform"] for d in decisions]
+    assert [d["true_positive"] for d in decisions] == good
+    assert all(d["correct_transform"] == (d["rre_deg"] < 5.0 and d["rte_m"] < 2.0 and d["reason"] == "")
+               for d in decisions)
     accepted = sum(d["accepted"] for d in decisions)
     counts = summary["at_thresholds"]
     assert counts["true_positives"] == sum(good) and counts["false_positives"] == accepted - sum(good)

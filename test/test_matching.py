@@ -293,3 +293,12 @@ def test_fine_matcher_matches_identical_patches(cfg):
     assert torch.equal(src, tgt)
     with pytest.raises(ValueError, match="mask"):
         matcher(feats, feats, mask[:, :5], mask)
+
+
+def test_fine_matcher_without_coarse_pairs(cfg):
+    matcher = FineMatcher(cfg["fine_matching"])
+    feats, mask = torch.randn(0, 8, 32), torch.ones(0, 8, dtype=torch.bool)
+    log_assignment = matcher(feats, feats, mask, mask)
+    assert log_assignment.shape == (0, 9, 9)
+    src, tgt, scores, pair = matcher.extract(log_assignment, torch.zeros(0, 8, 3), torch.zeros(0, 8, 3), mask, mask)
+    assert src.shape == (0, 3) and tgt.shape == (0, 3) and scores.shape == (0,) and pair.shape == (0,)

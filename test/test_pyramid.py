@@ -92,6 +92,7 @@ def test_preprocess_is_idempotent_and_handles_empty() -> None:
     ({"voxel_size": 0.0}, "voxel_size must be positive"),
     ({"max_points": 0}, "max_points"),
     ({"range_crop": [3.0, 1.0]}, "range_crop"),
+    ({"points": np.array([[1e30, 0.0, 0.0], [0.0, 0.0, 0.0]])}, "within 2\\^62 voxels"),
 ])
 def test_preprocess_rejects_bad_arguments(kwargs: dict, message: str) -> None:
     arguments = {"points": np.zeros((5, 3)), "voxel_size": 0.1, "max_points": 10, "range_crop": None} | kwargs

@@ -1,13 +1,14 @@
 """The sensor simulator: determinism, ground truth that aligns the clouds, measured overlap, LiDAR geometry, drives."""
 from __future__ import annotations
 
+import argparse
 import json
 
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from flat_ros.cli import main
+from flat_ros.commands import simulate
 from flat_ros.data.pairs_format import read_pairs_dir
 from flat_ros.data.scenes import MeshBuilder
 from flat_ros.data.sensors import SpinningLidar, make_raycaster
@@ -158,8 +159,10 @@ def test_write_pairs_dir_round_trip(tmp_path, indoor_pair):
 
 def test_simulate_command_writes_pairs(tmp_path, capsys):
     out = tmp_path / "sim"
-    assert main(["simulate", str(out), "--kind", "indoor", "--pairs", "2", "--seed", "40",
-                 "--overlap", "0.3", "0.9"]) == 0
+    parser = argparse.ArgumentParser(prog=simulate.NAME)
+    simulate.add_arguments(parser)
+    args = parser.parse_args([str(out), "--kind", "indoor", "--pairs", "2", "--seed", "40", "--overlap", "0.3", "0.9"])
+    assert simulate.run(args) == 0
     records = read_pairs_dir(out)
     assert [r.id for r in records] == ["sim-indoor-00000040", "sim-indoor-00000041"]
     assert "pairs/s" in capsys.readouterr().out

@@ -14,7 +14,7 @@ from typing import Any, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from flat_ros.bags.reader import BagReader, stamp_to_ns
+from flat_ros.bags.reader import BagReader, SkippedMessage, stamp_to_ns
 from flat_ros.evaluation.metrics import GT_RIGIDITY_TOLERANCE
 from flat_ros.geometry.transforms import invert_transform, is_rigid
 
@@ -28,12 +28,14 @@ POSE_TYPES = ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovari
 
 @dataclass
 class Trajectory:
-    """world_T_sensor poses (M, 4, 4) at strictly increasing stamps (M,) in ns; ``source`` says where they came from."""
+    """world_T_sensor poses (M, 4, 4) at strictly increasing stamps (M,) in ns; ``source`` says where they came from
+    and ``skipped`` how many of its messages could not be decoded."""
 
     stamps_ns: np.ndarray
     poses: np.ndarray
     source: str
     pseudo: bool = False
+    skipped: int = 0
 
     def __post_init__(self) -> None:
         self.stamps_ns = np.asarray(self.stamps_ns, dtype=np.int64)
@@ -58,7 +60,7 @@ class Trajectory:
         """The same trajectory moved from the body onto a sensor mounted at ``body_T_sensor``."""
         if not is_rigid(body_T_sensor, tol=RIGID_TOLERANCE):
             raise ValueError("the extrinsic must be a 4x4 rigid transform")
-        return Trajectory(self.stamps_ns, self.poses @ body_T_sensor, self.source, self.pseudo)
+        return Trajectory(self.stamps_ns, self.poses @ body_T_sensor, self.source, self.pseudo, self.skipped)
 
     def poses_at(self, stamps_ns: Sequence[int], tolerance_ns: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """Interpolated poses at ``stamps_ns`` and a mask of the stamps the trajectory covers.
@@ -124,18 +126,21 @@ def trajectory_from_bag(bag: BagReader, topic: str, child_frame: str | None = No
     extrinsic.
     """
     msgtype = bag.require_topic(topic, POSE_TYPES)
+    skipped: list[SkippedMessage] = []
+    messages = [item.message for item in bag.messages([topic], skipped)]
     if msgtype == "tf2_msgs/msg/TFMessage" and child_frame is None:
-        children = {t.child_frame_id for item in bag.messages([topic]) for t in item.message.transforms}
+        children = {t.child_frame_id for message in messages for t in message.transforms}
         if len(children) != 1:
             raise ValueError(f"TF topic '{topic}' carries frames {sorted(children)}; choose one with --gt-child-frame")
     poses: dict[int, np.ndarray] = {}
-    for item in bag.messages([topic]):
-        for stamp, T in _stamped_poses(item.message, msgtype, child_frame):
+    for message in messages:
+        for stamp, T in _stamped_poses(message, msgtype, child_frame):
             poses[stamp] = T
     if not poses:
         raise ValueError(f"topic '{topic}' holds no poses" + (f" of frame '{child_frame}'" if child_frame else ""))
     stamps = sorted(poses)
-    return Trajectory(np.array(stamps), np.stack([poses[s] for s in stamps]), f"topic {topic}")
+    return Trajectory(np.array(stamps), np.stack([poses[s] for s in stamps]), f"topic {topic}",
+                      skipped=len(skipped))
 
 
 def trajectory_from_tum(path: str | Path) -> Trajectory:
@@ -277,13 +282,14 @@ class GroundTruthSpec:
         if len(chosen) != 1:
             raise ValueError("choose exactly one ground truth source (--gt-topic, --gt-file or --gt-kiss-icp), got "
                              + (", ".join(chosen) or "none"))
+        if self.kiss_icp and self.extrinsic is not None:
+            raise ValueError("KISS-ICP tracks the sensor itself; an extrinsic applies to a topic or a file only")
 
 
 def load_ground_truth(spec: GroundTruthSpec, bag: BagReader, clouds: Sequence[np.ndarray],
                       stamps_ns: Sequence[int]) -> Trajectory:
     """The sensor trajectory ``spec`` asks for; ``clouds``/``stamps_ns`` are the sensor's scans (for KITTI files and
-    KISS-ICP). The extrinsic, when given, moves body poses onto the sensor (not applied to KISS-ICP, which already
-    tracks the sensor)."""
+    KISS-ICP). The extrinsic, when given, moves body poses onto the sensor."""
     if spec.kiss_icp:
         return kiss_icp_trajectory(clouds, stamps_ns, spec.kiss_max_range, spec.kiss_voxel_size)
     if spec.topic:

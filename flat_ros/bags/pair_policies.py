@@ -1,8 +1,8 @@
 """Which scans of a sequence to register against which: the pair policies of bag evaluation and loop checking.
 
-Every single-topic policy returns (target, source) index pairs with target < source (the later scan is registered onto the
-earlier one), sorted, without duplicates. Policies that need motion take sensor positions (M, 3) from the ground
-truth or from odometry.
+Every single-topic policy returns (target, source) index pairs with target < source (the later scan is
+registered onto the earlier one), sorted, without duplicates. Policies that need motion take sensor positions
+(M, 3) from the ground truth or from odometry.
 """
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator
 
 import numpy as np
-from rosbags.rosbag2 import Reader, ReaderError
+from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
 from flat_ros.io.pointcloud2 import read_xyz
@@ -95,9 +95,7 @@ class BagReader:
         try:
             self._reader = Reader(self.path)
             self._reader.open()
-        except (ReaderError, FileNotFoundError, OSError, ValueError, KeyError) as error:
-            raise ValueError(f"cannot read bag '{self.path}': {error}") from error
-        except Exception as error:  # corrupt sqlite databases and mcap files raise their own exception types
+        except Exception as error:  # rosbags, sqlite3 and the mcap parser each raise their own types
             raise ValueError(f"cannot read bag '{self.path}' ({type(error).__name__}): {error}") from error
 
     def __enter__(self) -> "BagReader":
@@ -156,12 +154,11 @@ class BagReader:
                              "with --topic")
         return clouds[0]
 
-    def messages(self, topics: Iterable[str] | None = None,
-                 skipped: list[SkippedMessage] | None = None) -> Iterator[BagMessage]:
+    def messages(self, topics: Iterable[str] | None, skipped: list[SkippedMessage]) -> Iterator[BagMessage]:
         """Decode the messages of ``topics`` (all when None) in deterministic order.
 
-        Messages that fail to deserialise are appended to ``skipped`` (when given) with the decoder's error and are
-        not yielded.
+        Messages that fail to deserialise are not yielded but appended to ``skipped`` with the decoder's error, so
+        that the caller can account for every message.
         """
         wanted = set(topics) if topics is not None else None
         connections = [c for c in self._reader.connections if wanted is None or c.topic in wanted]
@@ -171,8 +168,7 @@ class BagReader:
             try:
                 message = self.typestore.deserialize_cdr(raw, msgtype)
             except Exception as error:  # the CDR decoder raises assorted types on truncated or garbled data
-                if skipped is not None:
-                    skipped.append(SkippedMessage(topic, bag_time, f"undecodable {msgtype}: {type(error).__name__}"))
+                skipped.append(SkippedMessage(topic, bag_time, f"undecodable {msgtype}: {type(error).__name__}"))
                 continue
             yield BagMessage(topic, msgtype, bag_time, message)
 

@@ -5,6 +5,7 @@ Foxglove or RViz). Messages are built from the rosbags typestore, so the bags ar
 """
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -47,12 +48,23 @@ class BagWriter:
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
-        self.close()
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
 
     def close(self) -> None:
         """Finish the bag (writes metadata.yaml); safe to call twice."""
         if self._writer.storage is not None:
             self._writer.close()
+
+    def abort(self) -> None:
+        """Drop the unfinished bag: a half-written bag without metadata would only mislead whoever finds it.
+
+        The directory is ours to remove: the constructor refuses paths that already exist.
+        """
+        self._writer.abort()
+        shutil.rmtree(self.path, ignore_errors=True)
 
     def set_custom_data(self, key: str, value: str) -> None:
         """Store a string in the bag's metadata (e.g. where the data came from)."""
@@ -75,8 +87,8 @@ class BagWriter:
         """A std_msgs/Header for ``stamp_ns`` (must be non-negative)."""
         if stamp_ns < 0:
             raise ValueError(f"stamps must be non-negative, got {stamp_ns} ns")
-        stamp = self.types["builtin_interfaces/msg/Time"](sec=int(stamp_ns // 1_000_000_000),
-                                                         nanosec=int(stamp_ns % 1_000_000_000))
+        seconds, nanoseconds = divmod(int(stamp_ns), 1_000_000_000)
+        stamp = self.types["builtin_interfaces/msg/Time"](sec=seconds, nanosec=nanoseconds)
         return self.types["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
 
     def write_cloud(self, topic: str, stamp_ns: int, frame_id: str, points: np.ndarray,
@@ -132,11 +144,9 @@ class BagWriter:
         """nav_msgs/Odometry with pose T of ``child_frame_id`` in ``frame_id`` (covariance and twist left zero)."""
         types = self.types
         pose = types["geometry_msgs/msg/PoseWithCovariance"](pose=self.pose(T), covariance=np.zeros(36))
-        vector = types["geometry_msgs/msg/Vector3"]
-        twist = types["geometry_msgs/msg/TwistWithCovariance"](
-            twist=types["geometry_msgs/msg/Twist"](linear=vector(x=0.0, y=0.0, z=0.0),
-                                                  angular=vector(x=0.0, y=0.0, z=0.0)),
-            covariance=np.zeros(36))
+        zero = types["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
+        still = types["geometry_msgs/msg/Twist"](linear=zero, angular=zero)
+        twist = types["geometry_msgs/msg/TwistWithCovariance"](twist=still, covariance=np.zeros(36))
         message = types[ODOMETRY](header=self.header(stamp_ns, frame_id), child_frame_id=child_frame_id,
                                   pose=pose, twist=twist)
         self.write(topic, ODOMETRY, stamp_ns, message)

@@ -56,7 +56,8 @@ def add_registrar_arguments(parser: argparse.ArgumentParser) -> None:
                              "indoor 3DMatch RMSE < 0.2 m, LiDAR KITTI RRE < 5 deg and RTE < 2 m)")
     parser.add_argument("--max-rte", type=float, default=None, help="success bound on translation error, metres")
     parser.add_argument("--overlap-radius", type=float, default=None,
-                        help="distance (m) under which a point counts as overlapping (default 0.0375 indoor, 0.5 LiDAR)")
+                        help="distance (m) under which a point counts as overlapping "
+                             "(default 0.0375 indoor, 0.5 LiDAR)")
 
 
 def add_output_arguments(parser: argparse.ArgumentParser) -> None:

@@ -59,8 +59,8 @@ def run(args: argparse.Namespace) -> int:
           f"(confidence >= {args.min_confidence:g}, inliers >= {args.min_inliers})")
     if "at_thresholds" in summary:
         pr = summary["at_thresholds"]
-        print(f"against {summary['ground_truth']}: {pr['true_loops']} true loops, precision {_percent(pr['precision'])}, "
-              f"recall {_percent(pr['recall'])}")
+        print(f"against {summary['ground_truth']}: {pr['true_loops']} true loops, "
+              f"precision {_percent(pr['precision'])}, recall {_percent(pr['recall'])}")
         if summary["full_precision_confidence"] is None:
             print("no confidence threshold reaches 100% precision on these candidates")
         else:

@@ -131,10 +131,12 @@ def write_kitti_bag(out: str | Path, sequence: str | Path, layout: BagLayout, st
 
 
 def write_pairs_bag(out: str | Path, pairs_dir: str | Path, layout: BagLayout, storage: str = "sqlite3",
-                    target_topic: str = "/target", period_s: float = 1.0, offset_s: float = 0.01) -> int:
+                    target_topic: str = "/target", period_s: float = 1.0, offset_s: float = 0.01,
+                    trusted: bool = False) -> int:
     """A pairs-format directory: pair k's target on ``target_topic`` at k * period, its source on the layout's
     topic ``offset_s`` later; ground truth puts each target at the world origin and its source at T_target_source,
-    so ``bag-eval --topic SOURCE --target-topic TARGET`` evaluates exactly the listed pairs."""
+    so ``bag-eval --topic SOURCE --target-topic TARGET`` evaluates exactly the listed pairs. ``trusted`` allows
+    pickled 3DMatch ``.pth`` clouds."""
     pairs_dir = Path(pairs_dir)
     listing = pairs_dir / "pairs.json"
     if not listing.is_file():
@@ -151,7 +153,8 @@ def write_pairs_bag(out: str | Path, pairs_dir: str | Path, layout: BagLayout, s
         for number, entry in enumerate(entries):
             try:
                 T = np.asarray(entry["T_target_source"], dtype=float)
-                source, target = load_cloud(pairs_dir / entry["source"]), load_cloud(pairs_dir / entry["target"])
+                source = load_cloud(pairs_dir / entry["source"], trusted=trusted)
+                target = load_cloud(pairs_dir / entry["target"], trusted=trusted)
             except KeyError as error:
                 raise ValueError(f"{listing} pair {number}: missing key {error}") from error
             target_stamp = int(round(number * period_s * 1e9))
@@ -178,6 +181,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="PoseStamped, nav_msgs/Odometry or tf2_msgs/TFMessage")
     parser.add_argument("--frame-id", default="lidar", help="frame of the clouds")
     parser.add_argument("--world-frame", default="world", help="frame of the ground-truth poses")
+    parser.add_argument("--trusted", action="store_true", help="--pairs: allow pickled 3DMatch .pth clouds")
     parser.add_argument("--kitti-poses", default=None, help="KITTI poses file (default: found next to the sequence)")
     parser.add_argument("--max-scans", type=int, default=None, help="KITTI: only the first N scans")
     parser.add_argument("--seed", type=int, default=0, help="simulator seed")
@@ -195,7 +199,7 @@ def run(args: argparse.Namespace) -> int:
         if _kitti_poses_file(Path(args.kitti), args.kitti_poses) is None:
             print(f"note: no poses file found for {args.kitti}; the bag holds clouds only")
     elif args.pairs:
-        count = write_pairs_bag(args.out, args.pairs, layout, args.storage, args.target_topic)
+        count = write_pairs_bag(args.out, args.pairs, layout, args.storage, args.target_topic, trusted=args.trusted)
     else:
         count = write_drive_bag(args.out, args.simulate_drive, layout, args.storage, args.seed, args.spacing,
                                 args.speed, args.beams, args.azimuth_steps)

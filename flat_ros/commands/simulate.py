@@ -36,15 +36,16 @@ def run(args: argparse.Namespace) -> int:
     options = {}
     if args.kind == "outdoor":
         options["separation_range_m"] = (args.min_separation, args.max_separation)
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     pairs = [simulate_pair(args.kind, args.seed + k, tuple(args.overlap), **options)
              for k in tqdm(range(args.pairs), desc=f"simulate {args.kind}", unit="pair")]
-    seconds = time.perf_counter() - start
+    seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - cpu_start
     path = write_pairs_dir(args.out_dir, pairs)
     overlaps = np.array([p.overlap for p in pairs])
     points = np.array([len(p.source) + len(p.target) for p in pairs]) / 2
     print(f"wrote {len(pairs)} {args.kind} pairs to {path}")
     print(f"overlap: min {overlaps.min():.3f}, median {np.median(overlaps):.3f}, max {overlaps.max():.3f}; "
           f"{int(np.sum(overlaps < 0.3))} pairs below 30 %; mean points per cloud {points.mean():.0f}")
-    print(f"simulation: {seconds:.2f} s, {len(pairs) / seconds:.2f} pairs/s (writing excluded)")
+    print(f"simulation: {seconds:.2f} s wall ({cpu_seconds:.2f} s CPU), {len(pairs) / seconds:.2f} pairs/s "
+          f"(writing excluded)")
     return 0

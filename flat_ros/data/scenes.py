@@ -103,11 +103,16 @@ class IndoorScene:
 
 # ---------------------------------------------------------------------------------------------------------- indoor
 
+#: A rectangular wall opening: (u0, u1) along the wall and (z0, z1) in height, metres.
+Opening = tuple[float, float, float, float]
+
+
 def _wall_with_openings(builder: MeshBuilder, start: np.ndarray, direction: np.ndarray, length: float, height: float,
-                        thickness: float, openings: list[tuple[float, float, float, float]]) -> None:
+                        thickness: float, openings: list[Opening], solid: bool = False) -> None:
     """A vertical wall from ``start`` along the unit ``direction``, cut by (u0, u1, z0, z1) rectangular openings.
 
     The wall is assembled from boxes: full-height pieces between openings, and the parts below and above each one.
+    ``solid`` walls (partitions inside the room) are recorded as obstacles for camera placement.
     """
     yaw = float(np.arctan2(direction[1], direction[0]))
     cursor = 0.0
@@ -115,7 +120,7 @@ def _wall_with_openings(builder: MeshBuilder, start: np.ndarray, direction: np.n
     def piece(u0: float, u1: float, z0: float, z1: float) -> None:
         if u1 - u0 > 1e-3 and z1 - z0 > 1e-3:
             centre = start + direction * (u0 + u1) / 2 + np.array([0.0, 0.0, (z0 + z1) / 2])
-            builder.box((u1 - u0, thickness, z1 - z0), centre, yaw, solid=False)
+            builder.box((u1 - u0, thickness, z1 - z0), centre, yaw, solid=solid)
 
     for u0, u1, z0, z1 in sorted(openings):
         piece(cursor, u0, 0.0, height)
@@ -125,7 +130,7 @@ def _wall_with_openings(builder: MeshBuilder, start: np.ndarray, direction: np.n
     piece(cursor, length, 0.0, height)
 
 
-def _openings_for_wall(rng: np.random.Generator, length: float, height: float) -> list[tuple[float, float, float, float]]:
+def _openings_for_wall(rng: np.random.Generator, length: float, height: float) -> list[Opening]:
     """Zero to two non-overlapping doors or windows for a wall of ``length`` metres."""
     openings: list[tuple[float, float, float, float]] = []
     for _ in range(int(rng.integers(0, 3))):
@@ -192,22 +197,21 @@ def _clutter(builder: MeshBuilder, centre: np.ndarray, rng: np.random.Generator)
         builder.sphere(radius, centre + [0, 0, radius])
 
 
+def _against_wall(rng: np.random.Generator, size: np.ndarray, inset: float = 0.3) -> tuple[np.ndarray, float]:
+    """A floor position ``inset`` m from a random wall and the yaw that turns local -x (the back) to that wall."""
+    wall = int(rng.integers(0, 4))
+    along = rng.uniform(0.6, (size[0] if wall < 2 else size[1]) - 0.6)
+    placements = [(np.array([along, inset, 0.0]), np.pi / 2), (np.array([along, size[1] - inset, 0.0]), -np.pi / 2),
+                  (np.array([inset, along, 0.0]), 0.0), (np.array([size[0] - inset, along, 0.0]), np.pi)]
+    return placements[wall]
+
+
 def _furnish(builder: MeshBuilder, rng: np.random.Generator, size: np.ndarray) -> None:
     """Place 5-14 pieces of furniture and clutter; cabinets and shelves stand against walls, the rest anywhere."""
     for _ in range(int(rng.integers(5, 15))):
         kind = rng.choice(["box", "table", "chair", "shelf", "cylinder", "clutter"], p=[.2, .2, .2, .15, .1, .15])
         if kind in ("box", "shelf"):
-            wall = int(rng.integers(0, 4))
-            along = rng.uniform(0.6, (size[0] if wall < 2 else size[1]) - 0.6)
-            inset = 0.3
-            if wall == 0:
-                centre, yaw = np.array([along, inset, 0.0]), np.pi / 2
-            elif wall == 1:
-                centre, yaw = np.array([along, size[1] - inset, 0.0]), -np.pi / 2
-            elif wall == 2:
-                centre, yaw = np.array([inset, along, 0.0]), 0.0
-            else:
-                centre, yaw = np.array([size[0] - inset, along, 0.0]), np.pi
+            centre, yaw = _against_wall(rng, size)
         else:
             centre = np.array([rng.uniform(0.5, size[0] - 0.5), rng.uniform(0.5, size[1] - 0.5), 0.0])
             yaw = rng.uniform(0, 2 * np.pi)
@@ -248,7 +252,7 @@ def indoor_room(rng: np.random.Generator) -> IndoorScene:
         length = rng.uniform(0.4, 0.7) * size[1]
         door_at = rng.uniform(0.2, max(0.25, length - 1.1))
         _wall_with_openings(builder, np.array([x, 0.0, 0.0]), np.array([0, 1.0, 0]), length, size[2], t,
-                            [(door_at, door_at + 0.9, 0.0, 2.05)])
+                            [(door_at, door_at + 0.9, 0.0, 2.05)], solid=True)
     # Walls, floor and ceiling are not obstacles for camera placement; the room bounds take care of them.
     _furnish(builder, rng, size)
     return IndoorScene(builder.build(), np.zeros(3), size, builder.obstacle_boxes(),
@@ -362,7 +366,7 @@ class StreetScene:
     meta: dict = field(default_factory=dict)
 
     def sensor_pose(self, s: float, lateral: float = 0.0, height: float = LIDAR_MOUNT_HEIGHT) -> np.ndarray:
-        """world_T_sensor of a LiDAR ``height`` m above the ground, x forward along the road, z along the ground normal."""
+        """world_T_sensor of a LiDAR ``height`` m above the ground: x forward along the road, z the ground normal."""
         xy, heading = self.route.offset_point(s, lateral)
         grad = self.terrain.gradient(xy)
         up = np.array([-grad[0], -grad[1], 1.0])
@@ -395,10 +399,10 @@ def _ground(builder: MeshBuilder, terrain: Terrain, lo: np.ndarray, hi: np.ndarr
 
 def _building(builder: MeshBuilder, terrain: Terrain, base_xy: np.ndarray, heading: float, width: float,
               depth: float, rng: np.random.Generator) -> None:
-    """A building whose street face starts at ``base_xy`` (facing the road), with recessed facade sections.
+    """A building whose street face starts at ``base_xy`` and runs ``width`` m along ``heading`` (the road).
 
-    ``heading`` is the road direction; the building extends ``depth`` metres away from the road (to the left of
-    ``heading`` rotated by the caller's side choice, encoded in the sign of ``depth``).
+    It extends ``|depth|`` m away from the road: to the left of ``heading`` for ``depth`` > 0, to the right for < 0.
+    The facade is split into sections, some set back (recesses), some with a balcony slab.
     """
     along = np.array([np.cos(heading), np.sin(heading)])
     away = np.sign(depth) * np.array([-np.sin(heading), np.cos(heading)])
@@ -440,25 +444,9 @@ def _tree(builder: MeshBuilder, terrain: Terrain, xy: np.ndarray, rng: np.random
     builder.sphere(radius, np.array([*xy, z + trunk + radius * 0.8]), resolution=6)
 
 
-def street_loop(rng: np.random.Generator, loop_length: float | None = None) -> StreetScene:
-    """A street along a closed rounded-rectangle loop of about ``loop_length`` m (random 120-300 m when None)."""
-    length = float(loop_length) if loop_length is not None else rng.uniform(120.0, 300.0)
-    if length < 60.0:
-        raise ValueError(f"street_loop: loop_length must be >= 60 m, got {length}")
-    rc = min(rng.uniform(6.0, 10.0), length / 12)
-    ratio = rng.uniform(1.0, 2.0)
-    l2 = (length - 2 * np.pi * rc) / (2 * (1 + ratio))
-    route = LoopRoute(l1=ratio * l2, l2=l2, rc=rc)
-    road_half = rng.uniform(3.5, 5.5)
-    sidewalk = rng.uniform(2.0, 4.0)
-    terrain = Terrain.random(rng)
-    builder = MeshBuilder()
-    extent = np.array([route.l1 / 2 + rc, route.l2 / 2 + rc])
-    margin = 90.0
-    _ground(builder, terrain, -extent - margin, extent + margin, rng)
-
-    # Kerbs along both road edges, as short chord boxes that follow the curves.
-    stations = np.arange(0.0, route.length, 3.0)
+def _kerbs(builder: MeshBuilder, route: LoopRoute, terrain: Terrain, road_half: float, step: float = 3.0) -> None:
+    """Kerbs along both road edges, as short chord boxes that follow the curves."""
+    stations = np.arange(0.0, route.length, step)
     for side in (-1.0, 1.0):
         p0, headings = route.offset_point(stations, side * road_half)
         p1, _ = route.offset_point(np.append(stations[1:], route.length), side * road_half)
@@ -466,7 +454,11 @@ def street_loop(rng: np.random.Generator, loop_length: float | None = None) -> S
         for a, b, mid, h, z in zip(p0, p1, mids, headings, terrain.height(mids)):
             builder.box((float(np.linalg.norm(b - a)) + 0.05, 0.3, 0.3), np.array([*mid, z]), float(h), solid=False)
 
-    inner_room = min(route.l2 / 2 + rc, route.l1 / 2 + rc) - road_half - sidewalk
+
+def _frontages(builder: MeshBuilder, route: LoopRoute, terrain: Terrain, road_half: float, sidewalk: float,
+               rng: np.random.Generator) -> None:
+    """Buildings (and, in some gaps, garden walls) along both sides of every straight, behind the sidewalk."""
+    inner_room = min(route.l2 / 2 + route.rc, route.l1 / 2 + route.rc) - road_half - sidewalk
     for s0, s1 in route.straights():
         for side in (-1.0, 1.0):   # -1: outer side (right of the road), +1: inside the block
             s = s0 + rng.uniform(0.0, 4.0)
@@ -478,18 +470,20 @@ def street_loop(rng: np.random.Generator, loop_length: float | None = None) -> S
                         base, h = route.offset_point(s, side * (road_half + sidewalk))
                         _building(builder, terrain, base, h, width, side * depth, rng)
                 else:
-                    # A gap with a garden wall.
                     base, h = route.offset_point(s + width / 2, side * (road_half + sidewalk + 0.5))
                     wall_h = rng.uniform(1.0, 2.5)
                     builder.box((width, 0.3, wall_h + 0.5),
                                 np.array([*base, float(terrain.height(base)) + (wall_h - 0.5) / 2]), h)
                 s += width + rng.uniform(0.0, 5.0)
 
-    # Street furniture along the whole loop: poles and trees on the sidewalks, cars parked at the kerb.
+
+def _street_furniture(builder: MeshBuilder, route: LoopRoute, terrain: Terrain, road_half: float, sidewalk: float,
+                      rng: np.random.Generator) -> None:
+    """Poles and trees on the sidewalks and cars parked at the kerbs, all along the loop."""
     s = rng.uniform(0.0, 10.0)
     while s < route.length:
         side = rng.choice([-1.0, 1.0])
-        xy, h = route.offset_point(s, side * (road_half + rng.uniform(0.6, sidewalk - 0.4)))
+        xy, _ = route.offset_point(s, side * (road_half + rng.uniform(0.6, sidewalk - 0.4)))
         if rng.random() < 0.4:
             builder.cylinder(rng.uniform(0.06, 0.15), rng.uniform(3.0, 8.0), np.array([*xy, terrain.height(xy) - 0.2]),
                              resolution=8)
@@ -503,5 +497,26 @@ def street_loop(rng: np.random.Generator, loop_length: float | None = None) -> S
                 xy, h = route.offset_point(s, side * (road_half - 1.1))
                 _car(builder, terrain, xy, h + rng.normal(0.0, 0.03), rng)
             s += rng.uniform(5.5, 12.0)
+
+
+def street_loop(rng: np.random.Generator, loop_length: float | None = None) -> StreetScene:
+    """A street along a closed rounded-rectangle loop of ``loop_length`` m (random in 120-300 m when None)."""
+    length = float(loop_length) if loop_length is not None else rng.uniform(120.0, 300.0)
+    if length < 60.0:
+        raise ValueError(f"street_loop: loop_length must be >= 60 m, got {length}")
+    rc = min(rng.uniform(6.0, 10.0), length / 12)
+    ratio = rng.uniform(1.0, 2.0)
+    l2 = (length - 2 * np.pi * rc) / (2 * (1 + ratio))
+    route = LoopRoute(l1=ratio * l2, l2=l2, rc=rc)
+    road_half = rng.uniform(3.5, 5.5)
+    sidewalk = rng.uniform(2.0, 4.0)
+    terrain = Terrain.random(rng)
+    builder = MeshBuilder()
+    extent = np.array([route.l1 / 2 + rc, route.l2 / 2 + rc])
+    margin = 90.0   # ground out to about the LiDAR's range from anywhere on the loop
+    _ground(builder, terrain, -extent - margin, extent + margin, rng)
+    _kerbs(builder, route, terrain, road_half)
+    _frontages(builder, route, terrain, road_half, sidewalk, rng)
+    _street_furniture(builder, route, terrain, road_half, sidewalk, rng)
     return StreetScene(builder.build(), route, terrain, road_half,
-                       {"loop_length": round(route.length, 3), "road_half_width": round(road_half, 3)})
+                       {"loop_length_m": round(route.length, 3), "road_half_width_m": round(road_half, 3)})

@@ -28,9 +28,14 @@ def make_raycaster(mesh: o3d.t.geometry.TriangleMesh) -> o3d.t.geometry.Raycasti
 
 def cast(raycaster: o3d.t.geometry.RaycastingScene, origins: np.ndarray, directions: np.ndarray
          ) -> tuple[np.ndarray, np.ndarray]:
-    """Cast rays; returns the hit parameter t (inf on a miss, in units of the direction length) and hit normals."""
-    rays = np.concatenate([np.broadcast_to(origins, directions.shape), directions], axis=1).astype(np.float32)
-    answer = raycaster.cast_rays(o3d.core.Tensor(rays))
+    """Cast rays from ``origins`` ((3,) or (N, 3)) along (N, 3) ``directions``.
+
+    Returns the hit parameter t (inf on a miss, in units of the direction's length) and the hit surface normals.
+    """
+    rays = np.empty((len(directions), 6), dtype=np.float32)
+    rays[:, :3] = origins
+    rays[:, 3:] = directions
+    answer = raycaster.cast_rays(o3d.core.Tensor.from_numpy(rays))
     return answer["t_hit"].numpy(), answer["primitive_normals"].numpy()
 
 

@@ -102,7 +102,8 @@ def _search_overlap(render: Callable[[float], _Candidate | None], meter: _Overla
                     goal: float, overlap_range: tuple[float, float], iterations: int = 7) -> _Candidate | None:
     """Bisect a displacement parameter (overlap falls as it grows) until the overlap is near ``goal``.
 
-    ``render`` returns None for an unusable viewpoint (treated as too little overlap). The first candidate within
+    ``render`` returns None for an unusable viewpoint (inside furniture, too few points: treated as too little
+    overlap). The first candidate within
     ``tolerance`` of the goal and inside the range wins; otherwise the in-range candidate closest to the goal.
     """
     lo_range, hi_range = overlap_range
@@ -194,6 +195,8 @@ def _indoor_pair(seed: int, overlap_range: tuple[float, float], frames: int, max
                 return None
             target_poses = sweep_b.poses(start, yaw + s * max_turn, frames)
             target = camera.fragment(raycaster, target_poses, noise_rng, INDOOR_VOXEL)
+            if len(target) < MIN_CLOUD_POINTS:
+                return None
             return _Candidate(target, target, invert_transform(target_poses[0]) @ source_poses[0], s)
 
         meter = _OverlapMeter(source, radius, pose_rng)
@@ -325,9 +328,8 @@ def simulate_drive(seed: int, num_scans: int, spacing_m: float = 1.0, *, speed_m
         scans.append(lidar.scan(raycaster, pose, noise_rng))
         poses.append(pose)
         stamps.append(i * spacing_m / speed_mps)
-    meta = {"seed": int(seed), "loop_length_m": round(scene.route.length, 3),
-            "laps": round(distance / scene.route.length, 4), "closes_loop": bool(distance >= scene.route.length),
-            **scene.meta}
+    meta = {"seed": int(seed), "laps": round(distance / scene.route.length, 4),
+            "closes_loop": bool(distance >= scene.route.length), **scene.meta}
     return SimDrive(scans, poses, stamps, meta)
 
 
@@ -349,7 +351,7 @@ def write_pairs_dir(out_dir: str | Path, pairs: list[SimPair]) -> Path:
             np.save(out / names[role], np.asarray(getattr(pair, role), dtype=np.float32))
         entries.append({"id": pair.id, "category": pair.category, "source": names["source"],
                         "target": names["target"], "T_target_source": np.asarray(pair.T_target_source).tolist(),
-                        "overlap": round(float(pair.overlap), 6), "meta": pair.meta})
+                        "overlap": float(pair.overlap), "meta": pair.meta})
     path = out / "pairs.json"
     path.write_text(json.dumps(entries, indent=1), encoding="utf-8")
     return path

@@ -4,6 +4,8 @@ The pipeline: :func:`load_inputs` reads the cloud topic(s) and the ground truth 
 :func:`make_pairs` applies a pair policy; :func:`evaluate_bag` registers every pair (with a progress bar), and
 writes the per-pair table (CSV and JSON), the summary (registration recall, rotation / translation errors, success
 against distance and overlap), the plots and an output bag with the poses and correspondence clouds.
+Plots are drawn on ``matplotlib.figure.Figure`` objects and saved with the Agg renderer: no pyplot, no display,
+no global backend state.
 """
 from __future__ import annotations
 
@@ -15,22 +17,19 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+from scipy.spatial import cKDTree
+from tqdm import tqdm
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen before pyplot is imported)
-import numpy as np  # noqa: E402
-from scipy.spatial import cKDTree  # noqa: E402
-from tqdm import tqdm  # noqa: E402
-
-from flat_ros.bags.ground_truth import GroundTruthSpec, Trajectory, load_ground_truth, relative_transform  # noqa
-from flat_ros.bags.pair_policies import Pair, build_pairs, synchronized  # noqa: E402
-from flat_ros.bags.reader import BagReader, CloudSequence  # noqa: E402
-from flat_ros.bags.writer import BagWriter  # noqa: E402
-from flat_ros.evaluation.metrics import (BenchmarkProtocol, inlier_ratio, protocol_for_category,  # noqa: E402
+from flat_ros.bags.ground_truth import GroundTruthSpec, Trajectory, load_ground_truth, relative_transform
+from flat_ros.bags.pair_policies import Pair, build_pairs, synchronized
+from flat_ros.bags.reader import BagReader, CloudSequence
+from flat_ros.bags.writer import BagWriter
+from flat_ros.evaluation.metrics import (BenchmarkProtocol, inlier_ratio, protocol_for_category,
                                          registration_rmse, rre_deg, rte)
-from flat_ros.geometry.transforms import apply_transform  # noqa: E402
-from flat_ros.registration.result import Registrar, RegistrationResult  # noqa: E402
+from flat_ros.geometry.transforms import apply_transform
+from flat_ros.registration.result import Registrar, RegistrationResult
 
 DISTANCE_EDGES = (0.0, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, math.inf)
 OVERLAP_EDGES = (0.0, 0.1, 0.3, 0.5, 0.7, 1.0)
@@ -121,6 +120,9 @@ def make_pairs(inputs: EvalInputs, policy: str = "consecutive", sync_tolerance_s
                **policy_options: Any) -> list[Pair]:
     """Pairs by ``policy`` over one topic, or by nearest stamp when sources and targets are on two topics."""
     if not inputs.single_topic:
+        if policy != "consecutive":
+            raise ValueError(f"with a target topic, pairs are formed by nearest stamp; the '{policy}' policy "
+                             "applies to one topic")
         return synchronized(inputs.source.stamps_ns, inputs.target.stamps_ns, int(round(sync_tolerance_s * 1e9)))
     if policy in ("keyframes", "loops") and inputs.source_poses is None:
         raise ValueError(f"the '{policy}' policy needs sensor positions: give a ground truth source")
@@ -252,6 +254,7 @@ def summarize(records: Sequence[PairRecord], protocol: BenchmarkProtocol, inputs
         "protocol": asdict(protocol), "clouds": len(inputs.source.frames),
         "skipped_messages": sum(skipped.values()), "skipped_by_reason": skipped,
         "clouds_without_ground_truth": inputs.without_ground_truth,
+        "ground_truth_skipped_messages": inputs.trajectory.skipped if inputs.trajectory else 0,
         "pairs": len(records), "registered": len(registered), "correct": len(correct),
         "registration_recall": len(correct) / len(evaluated) if evaluated else None,
         "rre_deg": _stats([r.rre_deg for r in correct]), "rte_m": _stats([r.rte_m for r in correct]),
@@ -289,7 +292,8 @@ def _pair_colour(record: PairRecord) -> str:
 
 def plot_trajectory(inputs: EvalInputs, pairs: Sequence[Pair], records: Sequence[PairRecord], path: Path) -> None:
     """Top view of the ground-truth trajectory with each pair drawn as a segment coloured by its outcome."""
-    figure, axes = plt.subplots(figsize=(7, 7))
+    figure = Figure(figsize=(7, 7))
+    axes = figure.subplots()
     positions = inputs.source_poses[:, :3, 3]
     targets = inputs.target_poses[:, :3, 3]
     axes.plot(positions[:, 0], positions[:, 1], "-", color="black", lw=1, label="trajectory")
@@ -305,7 +309,6 @@ def plot_trajectory(inputs: EvalInputs, pairs: Sequence[Pair], records: Sequence
     axes.set_title(f"pairs on {title}")
     axes.legend(loc="best")
     figure.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(figure)
 
 
 def _error_panels(protocol: BenchmarkProtocol) -> list[tuple[str, float | None, str]]:
@@ -316,7 +319,8 @@ def _error_panels(protocol: BenchmarkProtocol) -> list[tuple[str, float | None, 
 def plot_error_histograms(records: Sequence[PairRecord], protocol: BenchmarkProtocol, path: Path) -> None:
     """Histograms of RRE, RTE and RMSE of the registered pairs, with the protocol's bounds where it sets them."""
     registered = [r for r in records if r.status == "ok" and r.rre_deg is not None]
-    figure, axes = plt.subplots(1, 3, figsize=(14, 4))
+    figure = Figure(figsize=(14, 4))
+    axes = figure.subplots(1, 3)
     for ax, (key, bound, unit) in zip(axes, _error_panels(protocol)):
         values = [getattr(r, key) for r in registered]
         if values:
@@ -328,13 +332,13 @@ def plot_error_histograms(records: Sequence[PairRecord], protocol: BenchmarkProt
         ax.set_ylabel("pairs")
     figure.suptitle(f"errors of {len(registered)} registered pairs ({protocol.name} protocol)")
     figure.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(figure)
 
 
 def plot_error_vs_distance(records: Sequence[PairRecord], protocol: BenchmarkProtocol, path: Path) -> None:
     """RRE, RTE and RMSE against the true distance between the scans, coloured by outcome."""
     shown = [r for r in records if r.rre_deg is not None]
-    figure, axes = plt.subplots(1, 3, figsize=(14, 4))
+    figure = Figure(figsize=(14, 4))
+    axes = figure.subplots(1, 3)
     for ax, (key, bound, unit) in zip(axes, _error_panels(protocol)):
         ax.scatter([r.distance_m for r in shown], [getattr(r, key) for r in shown], s=12,
                    c=[_pair_colour(r) for r in shown])
@@ -343,7 +347,6 @@ def plot_error_vs_distance(records: Sequence[PairRecord], protocol: BenchmarkPro
         ax.set_xlabel("distance between scans (m)")
         ax.set_ylabel(unit)
     figure.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(figure)
 
 
 @dataclass

@@ -11,21 +11,19 @@ from __future__ import annotations
 import csv
 import json
 from dataclasses import asdict, dataclass
+from itertools import groupby
 from pathlib import Path
 from typing import Any, Sequence
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+from tqdm import tqdm
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen before pyplot is imported)
-import numpy as np  # noqa: E402
-from tqdm import tqdm  # noqa: E402
-
-from flat_ros.bags.pair_policies import Pair  # noqa: E402
-from flat_ros.bags.reader import CloudFrame  # noqa: E402
-from flat_ros.evaluation.bag_eval import EvalInputs, PairRecord, run_pairs  # noqa: E402
-from flat_ros.evaluation.metrics import BenchmarkProtocol  # noqa: E402
-from flat_ros.registration.result import Registrar  # noqa: E402
+from flat_ros.bags.pair_policies import Pair
+from flat_ros.bags.reader import CloudFrame
+from flat_ros.evaluation.bag_eval import EvalInputs, PairRecord, run_pairs
+from flat_ros.evaluation.metrics import BenchmarkProtocol
+from flat_ros.registration.result import Registrar
 
 TRUE_WORDS = {"1", "true", "yes", "y", "t"}
 FALSE_WORDS = {"0", "false", "no", "n", "f"}
@@ -57,6 +55,9 @@ class LoopDecision:
     T_target_source: list[list[float]]
     true_loop: bool | None = None
     correct_transform: bool | None = None
+    overlap: float | None = None
+    rre_deg: float | None = None
+    rte_m: float | None = None
 
     @property
     def true_positive(self) -> bool:
@@ -79,7 +80,8 @@ def decide(records: Sequence[PairRecord], policy: AcceptancePolicy, min_overlap:
     for number, r in enumerate(records):
         accepted = policy.accepts(r)
         reason = r.reason if r.status != "ok" else ("" if accepted else "below the acceptance thresholds")
-        decision = LoopDecision(r.target_index, r.source_index, accepted, r.confidence, r.inliers, reason, r.T_est)
+        decision = LoopDecision(r.target_index, r.source_index, accepted, r.confidence, r.inliers, reason, r.T_est,
+                                overlap=r.overlap, rre_deg=r.rre_deg, rte_m=r.rte_m)
         if flags is not None and flags[number] is not None:
             decision.true_loop = flags[number]
         elif r.overlap is not None:
@@ -130,13 +132,10 @@ def pr_curve(records: Sequence[PairRecord], decisions: Sequence[LoopDecision], p
     thresholds, precision, recall = [], [], []
     tp = fp = 0
     full_threshold, full_recall = None, None
-    index = 0
-    while index < len(eligible):
-        threshold = eligible[index][0]
-        while index < len(eligible) and eligible[index][0] == threshold:
-            tp += eligible[index][1]
-            fp += not eligible[index][1]
-            index += 1
+    for threshold, group in groupby(eligible, key=lambda item: item[0]):   # ties enter (or leave) together
+        outcomes = [good for _, good in group]
+        tp += sum(outcomes)
+        fp += len(outcomes) - sum(outcomes)
         thresholds.append(threshold)
         precision.append(tp / (tp + fp))
         recall.append(tp / positives if positives else 0.0)
@@ -147,7 +146,8 @@ def pr_curve(records: Sequence[PairRecord], decisions: Sequence[LoopDecision], p
 
 def plot_pr_curve(curve: PrCurve, chosen: dict[str, Any], path: Path) -> None:
     """The precision-recall curve over confidence, with the chosen operating point and the 100%-precision point."""
-    figure, axes = plt.subplots(figsize=(6, 5))
+    figure = Figure(figsize=(6, 5))
+    axes = figure.subplots()
     if len(curve.thresholds):
         axes.step(curve.recall, curve.precision, where="post", color="tab:blue", label="over confidence")
     if chosen.get("precision") is not None and chosen.get("recall") is not None:
@@ -162,20 +162,20 @@ def plot_pr_curve(curve: PrCurve, chosen: dict[str, Any], path: Path) -> None:
     axes.set_title("loop-closure acceptance")
     axes.legend(loc="lower left")
     figure.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(figure)
 
 
 def write_decisions(decisions: Sequence[LoopDecision], out_dir: Path) -> list[Path]:
-    """decisions.csv (transform as 16 row-major numbers) and decisions.json."""
+    """decisions.csv (transform as 16 row-major numbers) and decisions.json, each with a true_positive column
+    (empty without ground truth)."""
     paths = [out_dir / "decisions.csv", out_dir / "decisions.json"]
-    rows = [asdict(d) for d in decisions]
+    rows = [{**asdict(d), "true_positive": d.true_positive if d.true_loop is not None else None} for d in decisions]
+    paths[1].write_text(json.dumps(rows, indent=1), encoding="utf-8")
     with open(paths[0], "w", newline="", encoding="utf-8") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(LoopDecision.__dataclass_fields__))
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         for row in rows:
             row["T_target_source"] = " ".join(f"{v:.9g}" for v in np.ravel(row["T_target_source"]))
             writer.writerow({k: "" if v is None else v for k, v in row.items()})
-    paths[1].write_text(json.dumps([asdict(d) for d in decisions], indent=1), encoding="utf-8")
     return paths
 
 

@@ -31,7 +31,11 @@ def grid_subsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     points = as_point_array(points)
     if len(points) == 0:
         return np.zeros((0, 3), dtype=np.float64)
-    cells = np.floor(points / voxel_size).astype(np.int64)
+    scaled = np.floor(points / voxel_size)
+    if not np.isfinite(scaled).all() or np.abs(scaled).max() >= 2.0 ** 62:
+        raise ValueError(f"coordinates must be finite and within 2^62 voxels of the origin (voxel {voxel_size} m, "
+                         f"largest |coordinate| {np.abs(points).max():.3g} m)")
+    cells = scaled.astype(np.int64)
     order = np.lexsort((cells[:, 2], cells[:, 1], cells[:, 0]))
     sorted_cells = cells[order]
     starts = np.ones(len(points), dtype=bool)

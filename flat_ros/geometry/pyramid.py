@@ -70,9 +70,10 @@ def stage_points(points: np.ndarray, voxel_size: float, num_stages: int) -> list
     return stages
 
 
-def radius_neighbors(queries: np.ndarray, support: np.ndarray, radius: float, limit: int) -> np.ndarray:
-    """For each query, up to ``limit`` support indices within ``radius``, nearest first, padded with len(support)."""
-    _, indices = cKDTree(support).query(queries, k=limit, distance_upper_bound=radius, workers=-1)
+def radius_neighbors(queries: np.ndarray, support: cKDTree, radius: float, limit: int) -> np.ndarray:
+    """For each query, up to ``limit`` indices of the support tree's points within ``radius``, nearest first,
+    padded with the number of support points."""
+    _, indices = support.query(queries, k=limit, distance_upper_bound=radius, workers=-1)
     return np.asarray(indices, dtype=np.int64).reshape(len(queries), limit)
 
 
@@ -103,10 +104,11 @@ def build_pyramid(points: np.ndarray, voxel_size: float, num_stages: int, radius
     if int(upsampling_limit) != upsampling_limit or upsampling_limit < 1:
         raise ValueError(f"upsampling_limit must be a positive integer, got {upsampling_limit}")
     stages = stage_points(array, voxel_size, num_stages)
+    trees = [cKDTree(points) for points in stages]        # one tree per stage serves all three kinds of list
     radii = [radius_factor * voxel_size * 2 ** s for s in range(num_stages)]
-    neighbors = [radius_neighbors(stages[s], stages[s], radii[s], limits[s]) for s in range(num_stages)]
-    subsampling = [radius_neighbors(stages[s + 1], stages[s], radii[s], limits[s]) for s in range(num_stages - 1)]
-    upsampling = [radius_neighbors(stages[s], stages[s + 1], 2 * radii[s], int(upsampling_limit))
+    neighbors = [radius_neighbors(stages[s], trees[s], radii[s], limits[s]) for s in range(num_stages)]
+    subsampling = [radius_neighbors(stages[s + 1], trees[s], radii[s], limits[s]) for s in range(num_stages - 1)]
+    upsampling = [radius_neighbors(stages[s], trees[s + 1], 2 * radii[s], int(upsampling_limit))
                   for s in range(num_stages - 1)]
     return Pyramid(points=[torch.from_numpy(p.astype(np.float32)) for p in stages],
                    neighbors=[torch.from_numpy(n) for n in neighbors],

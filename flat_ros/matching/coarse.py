@@ -96,7 +96,8 @@ class CoarseMatcher(nn.Module):
         least tau_c, the ``max_correspondences`` best of them when more pass. When fewer than
         ``min_correspondences`` pass (an untrained or unsure model), the ``min_correspondences`` best candidates
         are kept instead, mutual nearest neighbours first, then the best remaining entries, so that the
-        estimators always get hypotheses. Sorted by decreasing score; no gradient.
+        estimators always get hypotheses. Ordered best first (by score; in the fallback, mutual pairs before the
+        others); no gradient.
         """
         if log_assignment.ndim != 2 or min(log_assignment.shape) < 2:
             raise ValueError("log_assignment must be (N + 1, M + 1) with N, M >= 1, got "

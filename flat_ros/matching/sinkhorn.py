@@ -85,6 +85,8 @@ def log_optimal_transport(scores: torch.Tensor, dustbin: torch.Tensor, num_itera
     log_mu = _log_marginal(rows, m_valid, log_total)
     log_nu = _log_marginal(cols, n_valid, log_total)
 
+    if batch == 0:
+        return couplings
     potentials = None
     if method == "auto" and _dynamic_range(couplings, valid) <= SCALING_MAX_RANGE:
         potentials = _scaling_potentials(couplings, valid, valid_rows, valid_cols, log_mu, log_nu, num_iterations)

@@ -64,9 +64,10 @@ class KPConvFPN(nn.Module):
                                          ResidualBlock(width, width, kernel_size, groups)]))
         self.encoder = nn.ModuleList(stages)
 
+        self.decoder_stages = list(range(self.num_stages - 2, self.fine_stage - 1, -1))   # coarse to fine
         decoder: list[nn.Module] = []
         incoming = self.decoder_input_dim
-        for s in range(self.num_stages - 2, self.fine_stage - 1, -1):
+        for s in self.decoder_stages:
             channels = incoming + self.widths[s]
             decoder.append(nn.Linear(channels, self.fine_dim + 1) if s == self.fine_stage
                            else UnaryBlock(channels, self.widths[s], groups))
@@ -110,6 +111,6 @@ class KPConvFPN(nn.Module):
             raise ValueError(f"decoder input must be ({pyramid.points[-1].shape[0]}, {self.decoder_input_dim}), "
                              f"got {tuple(coarse.shape)}")
         latent = coarse
-        for block, s in zip(self.decoder, range(self.num_stages - 2, self.fine_stage - 1, -1)):
+        for block, s in zip(self.decoder, self.decoder_stages):
             latent = block(torch.cat([nearest_upsample(latent, pyramid.upsampling[s]), encoder_feats[s]], dim=1))
         return latent[:, :self.fine_dim], torch.sigmoid(latent[:, self.fine_dim])

@@ -24,9 +24,10 @@ Conventions fixed here (the paper is silent on them):
 * Cost normalisation: both cost matrices are divided by one common scale, the largest entry of either (detached),
   so that ``gw_epsilon`` is relative to the cost range and the two metrics stay comparable.
 * Gromov-Wasserstein: the square-loss entropic GW of Peyre et al. 2016 (as POT's ``entropic_gromov_wasserstein``):
-  each outer iteration linearises the GW energy at the current plan (cost ``2 (C^P S 1 ... - 2 C^P S C^Q)``, POT's
-  ``gwggrad``) and projects it on the uniform marginals with log-domain Sinkhorn, the potentials warm-started from
-  the previous outer iteration. The iterations run without gradient; then one more linearisation and one Sinkhorn
+  each outer iteration linearises the GW energy at the current plan S (POT's ``gwggrad``:
+  ``2 (rowmean((C^P)^2) + colmean((C^Q)^2) - 2 C^P S C^Q)``, evaluated through the rank-8 factors of the
+  squared-distance costs) and projects it on the uniform marginals with log-stabilised Sinkhorn, the potentials
+  warm-started from the previous outer iteration. The iterations run without gradient; then one more linearisation and one Sinkhorn
   projection pair are taken WITH gradient from the converged (detached) plan and potentials. That final step is a
   one-step approximation of the implicit gradient and is how the learnable alpha receives a gradient.
 * Similarity: ``s = S * max(N, M)``. With uniform marginals every plan entry is at most ``min(1/N, 1/M)``, so
@@ -136,9 +137,10 @@ def signed_normals(points: torch.Tensor, covariances: torch.Tensor) -> tuple[tor
     return evals.to(points.dtype), normals.to(points.dtype)
 
 
-def intra_cloud_cost(points: torch.Tensor, normals: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
-    """``C_sk = |p_s - p_k|^2 + alpha |v_s - v_k|^2`` (N, N), differentiable in alpha."""
-    return torch.cdist(points, points).square() + alpha * torch.cdist(normals, normals).square()
+def cost_embedding(points: torch.Tensor, normals: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+    """z = [p, sqrt(alpha) v] (N, 6): the intra-cloud cost ``C_sk = |p_s - p_k|^2 + alpha |v_s - v_k|^2`` is the
+    squared distance between the rows of z (differentiable in alpha)."""
+    return torch.cat([points, alpha.to(points.dtype).sqrt() * normals], dim=1)
 
 
 def _exp(x: torch.Tensor) -> torch.Tensor:
@@ -153,56 +155,75 @@ def _logsumexp(x: torch.Tensor, dim: int) -> torch.Tensor:
     return (peak + _exp(x - peak).sum(dim=dim, keepdim=True).log()).squeeze(dim)
 
 
-def _sinkhorn_potentials(cost: torch.Tensor, epsilon: float, f: torch.Tensor, g: torch.Tensor,
-                         iterations: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Sinkhorn on uniform marginals from potentials (f, g); plan = exp((f_i + g_j - C_ij) / eps).
+def _sinkhorn(cost: torch.Tensor, epsilon: float, f: torch.Tensor, g: torch.Tensor, iterations: int
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Sinkhorn on uniform marginals from potentials (f, g): new potentials and the plan
+    ``exp((f_i + g_j - C_ij) / eps)``.
 
     Log-stabilised with absorption (Schmitzer 2019): one log-domain projection pair brings the potentials to the
     scale of ``cost``, the remaining ``iterations - 1`` pairs are cheap matrix-vector scalings of the resulting
     kernel, and the scalings are absorbed back into the potentials at the end.
     """
     n, m = cost.shape
-    log_a, log_b = -math.log(n), -math.log(m)
-    f = epsilon * (log_a - _logsumexp((g[None, :] - cost) / epsilon, dim=1))
-    g = epsilon * (log_b - _logsumexp((f[:, None] - cost) / epsilon, dim=0))
+    scaled = cost / -epsilon
+    f = epsilon * (-math.log(n) - _logsumexp(scaled + g[None, :] / epsilon, dim=1))
+    g = epsilon * (-math.log(m) - _logsumexp(scaled + f[:, None] / epsilon, dim=0))
+    kernel = _exp(scaled + (f[:, None] + g[None, :]) / epsilon)
     if iterations == 1:
-        return f, g
-    kernel = _exp((f[:, None] + g[None, :] - cost) / epsilon)
+        return f, g, kernel
     u, v = kernel.new_ones(n), kernel.new_ones(m)
     for _ in range(iterations - 1):
         u = (1.0 / n) / (kernel @ v)
         v = (1.0 / m) / (kernel.T @ u)
-    return f + epsilon * u.log(), g + epsilon * v.log()
+    return f + epsilon * u.log(), g + epsilon * v.log(), kernel * u[:, None] * v[None, :]
 
 
-def _gw_linearisation(cost_p: torch.Tensor, cost_q: torch.Tensor, plan: torch.Tensor) -> torch.Tensor:
-    """Gradient of the square-loss GW energy at ``plan`` (POT's ``gwggrad``): an (N, M) linear cost."""
-    const = cost_p.square().mean(dim=1, keepdim=True) + cost_q.square().mean(dim=1)[None, :]
-    return 2.0 * (const - 2.0 * cost_p @ plan @ cost_q.T)
+def squared_distances(embedding: torch.Tensor) -> torch.Tensor:
+    """Dense (N, N) squared Euclidean distances between the rows of ``embedding``."""
+    return torch.cdist(embedding, embedding).square()
 
 
-def entropic_gromov_wasserstein(cost_p: torch.Tensor, cost_q: torch.Tensor, epsilon: float,
+def _factors(embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(L, R) of width d + 2 with ``L @ R.T`` = the squared distances of the (centred) rows of ``embedding``."""
+    z = embedding - embedding.mean(dim=0)
+    sq = z.square().sum(dim=1, keepdim=True)
+    ones = torch.ones_like(sq)
+    return torch.cat([sq, ones, -2.0 * z], dim=1), torch.cat([ones, sq, z], dim=1)
+
+
+def entropic_gromov_wasserstein(embedding_p: torch.Tensor, embedding_q: torch.Tensor, epsilon: float,
                                 outer_iterations: int, sinkhorn_iterations: int) -> torch.Tensor:
-    """Entropic GW plan (N, M) between two symmetric cost matrices with uniform marginals.
+    """Entropic square-loss GW plan (N, M), uniform marginals, between the metric spaces whose costs are the
+    squared Euclidean distances between the rows of ``embedding_p`` (N, d) and of ``embedding_q`` (M, d').
 
-    Iterations without gradient, then one differentiable linearisation + Sinkhorn projection pair (see the module
-    docstring); the result's gradient reaches ``cost_p`` and ``cost_q``.
+    A squared-distance matrix has rank <= d + 2, so the linearisation ``C^P S C^Q`` costs O((d + 2) N M) instead of
+    two dense N^3 products. Iterations without gradient, then one differentiable linearisation + Sinkhorn
+    projection pair (see the module docstring): the result's gradient reaches both embeddings.
     """
     if epsilon <= 0 or outer_iterations < 1 or sinkhorn_iterations < 1:
         raise ValueError(f"GW needs epsilon > 0 and >= 1 iterations, got epsilon={epsilon}, "
                          f"outer={outer_iterations}, sinkhorn={sinkhorn_iterations}")
-    n, m = cost_p.shape[0], cost_q.shape[0]
+    n, m = embedding_p.shape[0], embedding_q.shape[0]
+
+    def linearisation(const: torch.Tensor, left_p: torch.Tensor, right_p: torch.Tensor, left_q: torch.Tensor,
+                      right_q: torch.Tensor, plan: torch.Tensor) -> torch.Tensor:
+        """Gradient of the GW energy at ``plan`` (POT's ``gwggrad``): ``2 (const - 2 C^P plan C^Q)``."""
+        core = (right_p.T @ plan) @ right_q                                       # (d + 2, d' + 2)
+        return 2.0 * (const - 2.0 * (left_p @ core) @ left_q.T)
+
+    def terms(emb_p: torch.Tensor, emb_q: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        const = (squared_distances(emb_p).square().mean(dim=1, keepdim=True)
+                 + squared_distances(emb_q).square().mean(dim=1)[None, :])
+        return (const, *_factors(emb_p), *_factors(emb_q))
+
     with torch.no_grad():
-        cp, cq = cost_p.detach(), cost_q.detach()
-        plan = cp.new_full((n, m), 1.0 / (n * m))
-        f, g = cp.new_zeros(n), cp.new_zeros(m)
+        fixed = terms(embedding_p.detach(), embedding_q.detach())
+        plan = embedding_p.new_full((n, m), 1.0 / (n * m))
+        f, g = embedding_p.new_zeros(n), embedding_p.new_zeros(m)
         for _ in range(outer_iterations):
-            lin = _gw_linearisation(cp, cq, plan)
-            f, g = _sinkhorn_potentials(lin, epsilon, f, g, sinkhorn_iterations)
-            plan = _exp((f[:, None] + g[None, :] - lin) / epsilon)
-    lin = _gw_linearisation(cost_p, cost_q, plan)
-    f, g = _sinkhorn_potentials(lin, epsilon, f, g, 1)
-    return _exp((f[:, None] + g[None, :] - lin) / epsilon)
+            f, g, plan = _sinkhorn(linearisation(*fixed, plan), epsilon, f, g, sinkhorn_iterations)
+    lin = linearisation(*terms(embedding_p, embedding_q), plan)
+    return _sinkhorn(lin, epsilon, f, g, 1)[2]
 
 
 def plan_similarity(plan: torch.Tensor) -> torch.Tensor:
@@ -265,12 +286,11 @@ def compute_cross_geometry(points_p: torch.Tensor, points_q: torch.Tensor, alpha
         fg_q = eigen_features(points_q, evals_q, center)
         angles_pq = cross_angles(fg_p, fg_q, nbr_p, mask_p)
         angles_qp = cross_angles(fg_q, fg_p, nbr_q, mask_q)
-    alpha = alpha.to(points_p.dtype)
-    raw_p = intra_cloud_cost(points_p, normals_p, alpha)
-    raw_q = intra_cloud_cost(points_q, normals_q, alpha)
+    embed_p, embed_q = cost_embedding(points_p, normals_p, alpha), cost_embedding(points_q, normals_q, alpha)
+    raw_p, raw_q = squared_distances(embed_p), squared_distances(embed_q)
     scale = torch.maximum(raw_p.detach().max(), raw_q.detach().max()).clamp_min(_TINY)
     cost_p, cost_q = raw_p / scale, raw_q / scale
-    plan = entropic_gromov_wasserstein(cost_p, cost_q, float(cfg["gw_epsilon"]), int(cfg["gw_outer_iterations"]),
-                                       int(cfg["gw_sinkhorn_iterations"]))
+    plan = entropic_gromov_wasserstein(embed_p / scale.sqrt(), embed_q / scale.sqrt(), float(cfg["gw_epsilon"]),
+                                       int(cfg["gw_outer_iterations"]), int(cfg["gw_sinkhorn_iterations"]))
     return CrossGeometry(nbr_p, mask_p, nbr_q, mask_q, evals_p, evals_q, normals_p, normals_q, cost_p, cost_q,
                          plan, plan_similarity(plan), fg_p, fg_q, angles_pq, angles_qp)

@@ -20,31 +20,31 @@ from flat_ros.registration.procrustes import MIN_TOTAL_WEIGHT, weighted_procrust
 _RESIDUAL_CHUNK = 4_000_000
 
 
-def _residual_features(source: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-correspondence terms (n, 15) and constants (n,) of the expanded squared residual (see below)."""
+def _residual_features(source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per-correspondence factors (n, 17) of the expanded squared residual: p, q, q p^T, |p|^2 + |q|^2, 1."""
     outer = (target[:, :, None] * source[:, None, :]).reshape(-1, 9)
-    features = torch.cat([source, target, outer], dim=1)
-    return features, (source * source).sum(dim=1) + (target * target).sum(dim=1)
+    squared = (source * source).sum(dim=1, keepdim=True) + (target * target).sum(dim=1, keepdim=True)
+    return torch.cat([source, target, outer, squared, torch.ones_like(squared)], dim=1)
 
 
-def _squared_residuals(transforms: torch.Tensor, features: torch.Tensor, constants: torch.Tensor) -> torch.Tensor:
+def _squared_residuals(transforms: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
     """|R p + t - q|^2 of every correspondence under every transform (H, 4, 4): shape (H, n).
 
-    Expanded as |p|^2 + |q|^2 + |t|^2 + 2 (R^T t).p - 2 t.q - 2 <R, q p^T>, i.e. one (H, 15) x (15, n) product,
-    so no (H, n, 3) tensor of moved points is ever formed. float64 keeps the cancellation harmless.
+    Expanded as 2 (R^T t).p - 2 t.q - 2 <R, q p^T> + (|p|^2 + |q|^2) + |t|^2, i.e. a single (H, 17) x (17, n)
+    product: no (H, n, 3) tensor of moved points is formed. float64 keeps the cancellation harmless (it can make a
+    zero residual come out as a tiny negative number, which compares correctly).
     """
     rotation, translation = transforms[:, :3, :3], transforms[:, :3, 3]
     coefficients = torch.cat([2.0 * torch.einsum("hji,hj->hi", rotation, translation), -2.0 * translation,
-                              -2.0 * rotation.reshape(-1, 9)], dim=1)
-    return (coefficients @ features.T + constants[None] + (translation * translation).sum(dim=1)[:, None]
-            ).clamp(min=0.0)
+                              -2.0 * rotation.reshape(-1, 9), torch.ones_like(translation[:, :1]),
+                              (translation * translation).sum(dim=1, keepdim=True)], dim=1)
+    return coefficients @ features.T
 
 
-def _count_inliers(transforms: torch.Tensor, features: torch.Tensor, constants: torch.Tensor,
-                   radius: float) -> torch.Tensor:
+def _count_inliers(transforms: torch.Tensor, features: torch.Tensor, radius: float) -> torch.Tensor:
     """Inlier count (H,) of each hypothesis, evaluated in chunks of hypotheses to bound memory."""
     step = max(1, _RESIDUAL_CHUNK // max(features.shape[0], 1))
-    counts = [(_squared_residuals(transforms[i:i + step], features, constants) < radius ** 2).sum(dim=1)
+    counts = [(_squared_residuals(transforms[i:i + step], features) < radius ** 2).sum(dim=1)
               for i in range(0, transforms.shape[0], step)]
     return torch.cat(counts)
 
@@ -97,21 +97,32 @@ def local_to_global(source: torch.Tensor | np.ndarray, target: torch.Tensor | np
         raise ValueError("need acceptance_radius > 0, rounds >= 0 and min_correspondences >= 3, got "
                          f"{acceptance_radius}, {rounds}, {min_correspondences}")
 
+    if not (torch.isfinite(src).all() and torch.isfinite(tgt).all() and torch.isfinite(weight).all()):
+        raise ValueError("local-to-global registration got NaN or infinite points or scores")
+    if (weight < 0).any():
+        raise ValueError("local-to-global registration needs non-negative scores")
+    # Centred copies keep the expanded residuals well conditioned even for clouds far from their frame's origin.
+    source_centre, target_centre = src.mean(dim=0), tgt.mean(dim=0)
+    src, tgt = src - source_centre, tgt - target_centre
+
     patch_src, patch_tgt, patch_w = _patch_batches(src, tgt, weight, pairs, min_correspondences)
     if patch_src.shape[0]:
         hypotheses = weighted_procrustes(patch_src, patch_tgt, patch_w)
     else:
         hypotheses = weighted_procrustes(src, tgt, weight)[None]
-    features, constants = _residual_features(src, tgt)
-    best = int(_count_inliers(hypotheses, features, constants, acceptance_radius).argmax())
+    features = _residual_features(src, tgt)
+    best = int(_count_inliers(hypotheses, features, acceptance_radius).argmax())
     transform = hypotheses[best]
 
     def inliers_of(candidate: torch.Tensor) -> torch.Tensor:
-        return _squared_residuals(candidate[None], features, constants)[0] < acceptance_radius ** 2
+        return _squared_residuals(candidate[None], features)[0] < acceptance_radius ** 2
 
     for _ in range(rounds):
         inliers = inliers_of(transform)
         if int(inliers.sum()) < 3 or float((weight * inliers).sum()) <= MIN_TOTAL_WEIGHT:
             break
         transform = weighted_procrustes(src, tgt, weight * inliers)
-    return transform.cpu().numpy(), inliers_of(transform).cpu().numpy()
+    inliers = inliers_of(transform)
+    result = transform.clone()
+    result[:3, 3] = transform[:3, 3] + target_centre - transform[:3, :3] @ source_centre
+    return result.cpu().numpy(), inliers.cpu().numpy()

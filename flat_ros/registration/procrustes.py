@@ -50,7 +50,7 @@ def weighted_procrustes(source: torch.Tensor, target: torch.Tensor,
     tgt_centre = (w[:, :, None] * tgt).sum(dim=1)
     src_c = src - src_centre[:, None]
     tgt_c = tgt - tgt_centre[:, None]
-    cross = torch.einsum("bn,bni,bnj->bij", w, src_c, tgt_c)
+    cross = torch.bmm((w[:, :, None] * src_c).transpose(1, 2), tgt_c)
     u, _, vh = torch.linalg.svd(cross)
     v = vh.transpose(1, 2)
     sign = torch.det(v @ u.transpose(1, 2))

@@ -96,11 +96,10 @@ def _align_kiss_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointC
     """KISS-ICP: target into a voxel hash map, source aligned to it from T_init."""
     voxel_size = float(config_value(cfg, SECTION, "voxel_size"))
     max_distance = float(config_value(cfg, SECTION, "max_correspondence_distance"))
-    target_points = np.asarray(target.points)
-    extent = float(np.linalg.norm(target_points - target_points.mean(axis=0), axis=1).max())
-    voxel_map = VoxelHashMap(voxel_size=voxel_size, max_distance=2.0 * extent + max_distance,
+    # max_distance only prunes the map in KISS-ICP's odometry updates; a one-shot map keeps every target point.
+    voxel_map = VoxelHashMap(voxel_size=voxel_size, max_distance=float("inf"),
                              max_points_per_voxel=int(config_value(cfg, SECTION, "kiss_max_points_per_voxel")))
-    voxel_map.add_points(target_points)
+    voxel_map.add_points(np.asarray(target.points))
     registration = Registration(max_num_iterations=int(config_value(cfg, SECTION, "max_iterations")),
                                 convergence_criterion=float(config_value(cfg, SECTION,
                                                                          "kiss_convergence_criterion")))
@@ -132,7 +131,8 @@ def refine(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, method: s
     ``cfg`` is the preset's ``refinement`` section (keys ``max_correspondence_distance``, ``voxel_size``,
     ``max_iterations``, ``open3d_variant``, ``kiss_max_points_per_voxel``, ``kiss_convergence_criterion``).
     Raises ValueError for an unknown method, a non-rigid T_init or clouds with too few finite points. A T_init
-    that is rigid to RIGID_TOLERANCE has its rotation re-orthonormalised before ICP starts (``T_before`` records it as given).
+    that is rigid to RIGID_TOLERANCE has its rotation re-orthonormalised before ICP starts (``T_before`` records
+    it as given).
     """
     if method not in METHODS:
         raise ValueError(f"unknown refinement method '{method}'; choose one of {', '.join(METHODS)}")

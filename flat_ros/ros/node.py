@@ -11,13 +11,13 @@ import functools
 import gc
 import os
 import sys
+import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped, TransformStamped
 from rcl_interfaces.msg import SetParametersResult
@@ -35,7 +35,7 @@ from visualization_msgs.msg import MarkerArray
 from flat_ros import pairing
 from flat_ros.io.pointcloud2 import XYZ, point_dtype, read_xyz
 from flat_ros.pairing import Job, PairingEngine, StampedCloud, admit_points
-from flat_ros.quality import QualityReport, assess, publishable_covariance
+from flat_ros.quality import QualityReport, VerdictTally, assess, publishable_covariance
 from flat_ros.registration.factory import build_registrar
 from flat_ros.registration.result import Registrar, RegistrationResult
 from flat_ros.ros import messages, parameters
@@ -45,6 +45,7 @@ LOG_THROTTLE_S = 10.0
 HARDWARE_ID = "flat_ros"
 OUT_OF_MEMORY = "out_of_memory"
 NO_XYZ = "no_xyz"
+INTERNAL_ERROR = "internal_error"
 #: Drops decided inside the pairing engine (not at the input callback), logged from the diagnostics timer.
 PAIRING_DROPS = (pairing.QUEUE_FULL, pairing.NO_PARTNER, pairing.NO_TARGET)
 INPUT_QOS_POLICIES = (QoSPolicyKind.HISTORY, QoSPolicyKind.DEPTH, QoSPolicyKind.RELIABILITY,
@@ -82,11 +83,26 @@ def release_memory() -> None:
         torch.cuda.empty_cache()
 
 
+def guarded(callback: Callable[..., None]) -> Callable[..., None]:
+    """Wrap a node callback so that an unexpected exception is counted and logged instead of ending the spin.
+
+    An exception escaping a callback stops rclpy's executor, which would silently end all processing.
+    """
+    @functools.wraps(callback)
+    def wrapper(self: "RegistrationNode", *args: Any) -> None:
+        try:
+            callback(self, *args)
+        except Exception as error:  # noqa: BLE001 - the node must keep running whatever a callback hits
+            self.events.report(INTERNAL_ERROR, f"{callback.__name__} raised {type(error).__name__}: {error}")
+    return wrapper
+
+
 class EventLog:
     """Counts anomalies by kind and logs each kind once, then at most every ``throttle_s`` seconds with a tally."""
 
     def __init__(self, log: Callable[[str], None], throttle_s: float = LOG_THROTTLE_S) -> None:
-        self.counts: Counter[str] = Counter()
+        self._lock = threading.Lock()
+        self._counts: Counter[str] = Counter()
         self._log = log
         self._throttle_s = throttle_s
         self._last: dict[str, float] = {}
@@ -94,44 +110,31 @@ class EventLog:
 
     def report(self, kind: str, message: str, count: int = 1) -> None:
         """Count ``count`` occurrences of ``kind`` and log ``message`` unless this kind was logged recently."""
-        self.counts[kind] += count
-        now = time.monotonic()
-        if kind in self._last and now - self._last[kind] < self._throttle_s:
-            self._unlogged[kind] += count
-            return
-        suppressed = self._unlogged.pop(kind, 0)
+        with self._lock:
+            self._counts[kind] += count
+            now = time.monotonic()
+            if kind in self._last and now - self._last[kind] < self._throttle_s:
+                self._unlogged[kind] += count
+                return
+            suppressed = self._unlogged.pop(kind, 0)
+            total = self._counts[kind]
+            self._last[kind] = now
         tally = f" ({suppressed} more since the last report)" if suppressed else ""
-        self._log(f"[{kind}] {message}{tally}; total {self.counts[kind]}")
-        self._last[kind] = now
+        self._log(f"[{kind}] {message}{tally}; total {total}")
+
+    def counts(self) -> dict[str, int]:
+        """A copy of the counts by kind."""
+        with self._lock:
+            return dict(self._counts)
 
 
 @dataclass
-class ResultStats:
-    """Running figures about results, for /diagnostics."""
+class LastResult:
+    """The newest result's verdict and figures, as /diagnostics shows them."""
 
-    accepted: int = 0
-    rejected: int = 0
-    accept_streak: int = 0
-    reject_streak: int = 0
-    failed_checks: Counter[str] = field(default_factory=Counter)
-    last: dict[str, Any] = field(default_factory=dict)
-    last_level: bytes = DiagnosticStatus.STALE
-    last_message: str = "no result yet"
-
-    def record(self, report: QualityReport, figures: dict[str, Any], level: bytes) -> None:
-        """Count one verdict and keep its figures as the latest."""
-        if report.accepted:
-            self.accepted += 1
-            self.accept_streak += 1
-            self.reject_streak = 0
-        else:
-            self.rejected += 1
-            self.reject_streak += 1
-            self.accept_streak = 0
-            self.failed_checks.update(report.failed_checks)
-        self.last = figures
-        self.last_level = level
-        self.last_message = report.reason
+    level: bytes = DiagnosticStatus.STALE
+    message: str = "no result yet"
+    figures: dict[str, Any] = field(default_factory=dict)
 
 
 class RegistrationNode(Node):
@@ -156,7 +159,9 @@ class RegistrationNode(Node):
                                     {pairing.SOURCE: str(self._values["source_frame"]),
                                      pairing.TARGET: str(self._values["target_frame"])})
         self.events = EventLog(self.get_logger().warning)
-        self.stats = ResultStats()
+        self._results_lock = threading.Lock()
+        self._tally = VerdictTally()
+        self._last = LastResult()
         self.enabled = True
         self._rng = np.random.default_rng(0)
         self._rss_start_mb = resident_memory_mb()
@@ -187,13 +192,13 @@ class RegistrationNode(Node):
             raise ValueError(f"cannot build the '{kwargs['method']}' registrar: {error}") from error
 
     def _make_inputs(self) -> None:
-        self._subscriptions_by_role = {}
+        self.subscriptions_by_role = {}
         for role in self.engine.roles():
             topic = f"~/{role}"
             qos = QoSProfile(**{k: getattr(qos_profile_sensor_data, k)
                                 for k in ("history", "depth", "reliability", "durability")})
             events = SubscriptionEventCallbacks(incompatible_qos=functools.partial(self._on_incompatible_qos, role))
-            self._subscriptions_by_role[role] = self.create_subscription(
+            self.subscriptions_by_role[role] = self.create_subscription(
                 PointCloud2, topic, functools.partial(self._on_cloud, role), qos,
                 callback_group=self._input_group, event_callbacks=events,
                 qos_overriding_options=QoSOverridingOptions(INPUT_QOS_POLICIES))
@@ -230,49 +235,62 @@ class RegistrationNode(Node):
                  f"refinement={self._values['refinement']} queue_size={self._values['queue_size']} "
                  f"sync_tolerance={self._values['sync_tolerance']}s use_sim_time="
                  f"{self.get_parameter('use_sim_time').value}")
-        for sub in self._subscriptions_by_role.values():
+        if getattr(self._registrar, "trained", True) is False:
+            log.warning("the FLAT model has no weights (untrained): its poses are meaningless until weights are "
+                        "given (parameter 'weights') or shipped with the preset")
+        for sub in self.subscriptions_by_role.values():
             log.info(f"subscribing {sub.topic_name} requesting QoS {describe_qos(sub.qos_profile)}")
         for pub in (self.pub_pose, self.pub_correspondences, self.pub_diagnostics):
             log.info(f"publishing {pub.topic_name} offering QoS {describe_qos(pub.qos_profile)}")
         self._log_new_publishers()
 
     # ---- inputs ---------------------------------------------------------------------------------------------
+    @guarded
     def _on_cloud(self, role: str, msg: PointCloud2) -> None:
         if not self.enabled:
             self.engine.drop_input(role, pairing.DISABLED)
             return
+        try:
+            cloud = self._admit(role, msg)
+        except Exception as error:  # noqa: BLE001 - count the input even when conversion hits a bug
+            self._refuse(role, INTERNAL_ERROR, f"reading a {role} cloud raised {type(error).__name__}: {error}")
+            return
+        if cloud is None:
+            return
+        reason = self.engine.submit(cloud)
+        if reason:
+            self.events.report(reason, f"{role} cloud stamped {cloud.stamp_ns * 1e-9:.3f} s in frame "
+                                       f"'{cloud.frame_id}' dropped: {reason.replace('_', ' ')}")
+            return
+        self._input_delay_s[role] = (self.get_clock().now().nanoseconds - cloud.stamp_ns) * 1e-9
+        self._wake.trigger()
+
+    def _admit(self, role: str, msg: PointCloud2) -> StampedCloud | None:
+        """Convert and check one input; None (counted and logged) when its content is unusable."""
         stamp_ns = messages.to_ns(msg.header.stamp)
         try:
             names = point_dtype(msg).names
             missing = [axis for axis in XYZ if axis not in names]
             if missing:
                 self._refuse(role, NO_XYZ, f"{role} cloud has no field(s) {missing} (fields: {list(names)})")
-                return
-            points = read_xyz(msg)
-            points, reason, capped = admit_points(points, int(self._values["min_points"]),
+                return None
+            points, reason, capped = admit_points(read_xyz(msg), int(self._values["min_points"]),
                                                   int(self._values["max_input_points"]), self._rng)
         except ValueError as error:
             self._refuse(role, pairing.MALFORMED, f"{role} cloud is malformed: {error}")
-            return
+            return None
         except MemoryError:
             release_memory()
             self._refuse(role, OUT_OF_MEMORY, f"out of memory while reading a {role} cloud of "
                                               f"{msg.width * msg.height} points")
-            return
+            return None
         if points is None:
             self._refuse(role, reason, f"{role} cloud stamped {stamp_ns * 1e-9:.3f} s: {reason.replace('_', ' ')}")
-            return
+            return None
         if capped:
             self.events.report("capped", f"{role} cloud of {msg.width * msg.height} points subsampled to "
                                          f"max_input_points={self._values['max_input_points']}")
-        cloud = StampedCloud(stamp_ns, msg.header.frame_id, points, role)
-        reason = self.engine.submit(cloud)
-        if reason:
-            self.events.report(reason, f"{role} cloud stamped {stamp_ns * 1e-9:.3f} s in frame "
-                                       f"'{msg.header.frame_id}' dropped: {reason.replace('_', ' ')}")
-            return
-        self._input_delay_s[role] = (self.get_clock().now().nanoseconds - stamp_ns) * 1e-9
-        self._wake.trigger()
+        return StampedCloud(stamp_ns, msg.header.frame_id, points, role)
 
     def _refuse(self, role: str, reason: str, message: str) -> None:
         self.engine.drop_input(role, reason)
@@ -286,7 +304,7 @@ class RegistrationNode(Node):
 
     def _log_new_publishers(self) -> None:
         """Log the offered QoS of each newly discovered publisher on an input topic, flagging mismatches."""
-        for role, sub in self._subscriptions_by_role.items():
+        for role, sub in self.subscriptions_by_role.items():
             wanted = sub.qos_profile
             for info in self.get_publishers_info_by_topic(sub.topic_name):
                 key = (role, bytes(info.endpoint_gid))
@@ -303,15 +321,25 @@ class RegistrationNode(Node):
                     problem = " INCOMPATIBLE: volatile publisher, transient-local subscription"
                 text = (f"publisher {info.node_namespace.rstrip('/')}/{info.node_name} on {sub.topic_name} offers "
                         f"QoS {describe_qos(offered)}; this node requests {describe_qos(wanted)}{problem}")
-                (self.get_logger().error if problem else self.get_logger().info)(text)
+                if problem:
+                    self.get_logger().error(text)
+                else:
+                    self.get_logger().info(text)
 
     # ---- inference ------------------------------------------------------------------------------------------
+    @guarded
     def _work(self) -> None:
         while self.context.ok():
             job = self.engine.next_job()
             if job is None:
                 return
-            self._process(job)
+            try:
+                self._process(job)
+            except Exception as error:  # noqa: BLE001 - a bug in one job must not stall the queue
+                if not job.finished:
+                    self.engine.finish(job, np.eye(4), accepted=False)
+                self.events.report(INTERNAL_ERROR, f"processing the cloud stamped {job.source.stamp_ns * 1e-9:.3f} s "
+                                                   f"raised {type(error).__name__}: {error}")
 
     def _process(self, job: Job) -> None:
         started = time.perf_counter()
@@ -330,7 +358,9 @@ class RegistrationNode(Node):
                                    **{f"time_{k}_s": v for k, v in result.timings.items()}}
         level = DiagnosticStatus.OK if report.accepted else (
             DiagnosticStatus.WARN if result.success else DiagnosticStatus.ERROR)
-        self.stats.record(report, figures, level)
+        with self._results_lock:
+            self._tally.record(report)
+            self._last = LastResult(level, report.reason, figures)
 
     def _register(self, job: Job) -> RegistrationResult:
         """Run the registrar; on out-of-memory retry once with half the points (on CPU when it ran on CUDA)."""
@@ -409,6 +439,7 @@ class RegistrationNode(Node):
                                           "accepted" if report.accepted else f"rejected: {report.reason}", values)
 
     # ---- diagnostics ----------------------------------------------------------------------------------------
+    @guarded
     def _publish_diagnostics(self) -> None:
         self._log_new_publishers()
         counts = self.engine.accounting()
@@ -440,20 +471,19 @@ class RegistrationNode(Node):
                 pipeline[f"{role}_{key}"] = n
         dropped = sum(counts.dropped().values())
         pipeline["dropped_total"] = dropped
-        pipeline["capped_inputs"] = self.events.counts.get("capped", 0)
+        pipeline["capped_inputs"] = self.events.counts().get("capped", 0)
         pipe_level = DiagnosticStatus.OK if self.enabled else DiagnosticStatus.WARN
-        stats = self.stats
-        result_values = {"accepted_total": stats.accepted, "rejected_total": stats.rejected,
-                         "accept_streak": stats.accept_streak, "reject_streak": stats.reject_streak,
-                         **{f"rejected_by_{k}": v for k, v in sorted(stats.failed_checks.items())}, **stats.last}
-        errors = dict(sorted(self.events.counts.items()))
+        with self._results_lock:
+            result_values = {**self._tally.as_dict(), **self._last.figures}
+            last = self._last
+        errors = dict(sorted(self.events.counts().items()))
         resources = {"method": self._registrar.name, "device": self._registrar.device,
+                     "trained": getattr(self._registrar, "trained", True),
                      "rss_mb": resident_memory_mb(), "rss_start_mb": self._rss_start_mb}
         return [
             messages.diagnostic_status(f"{name}: pipeline", HARDWARE_ID, pipe_level,
                                        f"{dropped} dropped" if dropped else "ok", pipeline),
-            messages.diagnostic_status(f"{name}: last result", HARDWARE_ID, stats.last_level, stats.last_message,
-                                       result_values),
+            messages.diagnostic_status(f"{name}: last result", HARDWARE_ID, last.level, last.message, result_values),
             messages.diagnostic_status(f"{name}: events", HARDWARE_ID,
                                        DiagnosticStatus.WARN if errors else DiagnosticStatus.OK,
                                        ", ".join(f"{k}={v}" for k, v in errors.items()) or "none", errors),

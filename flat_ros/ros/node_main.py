@@ -16,24 +16,30 @@ EXECUTOR_THREADS = 4
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the node; exit 0 on a clean shutdown, 2 when the parameters or the registrar are invalid."""
-    args = sys.argv if argv is None else argv
-    rclpy.init(args=args)
+    """Run the node; exit 0 on a clean shutdown (SIGINT included), 2 when the parameters or registrar are invalid.
+
+    rclpy's signal handler shuts the context down and then raises KeyboardInterrupt wherever the main thread is,
+    so the whole life of the node, construction included, sits inside the handler.
+    """
+    rclpy.init(args=sys.argv if argv is None else argv)
+    node: RegistrationNode | None = None
+    executor: MultiThreadedExecutor | None = None
     try:
-        node = RegistrationNode()
-    except ValueError as error:
-        print(f"flat_registration_node: {error}", file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
-    executor = MultiThreadedExecutor(num_threads=EXECUTOR_THREADS)
-    executor.add_node(node)
-    try:
+        try:
+            node = RegistrationNode()
+        except ValueError as error:
+            print(f"flat_registration_node: {error}", file=sys.stderr)
+            return 2
+        executor = MultiThreadedExecutor(num_threads=EXECUTOR_THREADS)
+        executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        executor.shutdown()
-        node.destroy_node()
+        if executor is not None:
+            executor.shutdown()
+        if node is not None:
+            node.destroy_node()
         rclpy.try_shutdown()
     return 0
 

@@ -35,6 +35,7 @@ def _no_autocast(device: torch.device) -> torch.autocast:
 
 
 def _check_finite(tensor: torch.Tensor, name: str) -> None:
+    """A ValueError naming ``name`` when the tensor holds NaN or inf (bad input must never become a NaN loss)."""
     if not torch.isfinite(tensor).all():
         raise ValueError(f"{name} contains NaN or infinite values")
 

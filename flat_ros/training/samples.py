@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from flat_ros.data.augment import augment_pair
+from flat_ros.data.augment import augmentation_for
 from flat_ros.data.datasets import KittiOdometryDataset, PairsDirDataset, ThreeDMatchDataset
 from flat_ros.data.simulator import simulate_pair
 from flat_ros.geometry.preprocess import preprocess_cloud
@@ -25,7 +25,8 @@ TEST_SEED_START = 1_000_000
 
 
 class PreparedPairs(Dataset):
-    """Pyramids of ``raw(index)`` pairs, augmented with a generator seeded by ``seed`` and the index."""
+    """Pyramids of ``raw(index)`` pairs: cropped, voxelised and capped, then augmented (generator seeded by
+    ``seed`` and the index) as GeoTransformer does, so augmentation acts on the points the network sees."""
 
     def __init__(self, raw: Callable[[int], RawPair], length: int, cfg: dict[str, Any], kind: str, augment: bool,
                  seed: int) -> None:
@@ -43,19 +44,18 @@ class PreparedPairs(Dataset):
         if not 0 <= index < self.length:
             raise IndexError(index)
         pair = self.raw(int(index))
-        source, target = np.asarray(pair["source"]), np.asarray(pair["target"])
         T = np.asarray(pair["T_target_source"], dtype=np.float64)
-        if self.augment:
-            rng = np.random.default_rng([self.seed, int(index)])
-            source, target, T = augment_pair(source, target, T, self.kind, rng)
         pre = self.cfg["preprocessing"]
         crop = pre.get("range_crop")
-        pyramids = []
-        for cloud in (source, target):
-            points = preprocess_cloud(cloud, float(pre["voxel_size"]), int(pre["max_points"]),
-                                      tuple(crop) if crop else None, seed=int(index))
-            pyramids.append(build_pyramid(points, float(pre["voxel_size"]), int(pre["num_stages"]),
-                                          float(pre["radius_factor"]), list(pre["neighbor_limits"])))
+        source, target = (preprocess_cloud(np.asarray(cloud), float(pre["voxel_size"]), int(pre["max_points"]),
+                                           tuple(crop) if crop else None, seed=int(index))
+                          for cloud in (pair["source"], pair["target"]))
+        if self.augment:
+            rng = np.random.default_rng([self.seed, int(index)])
+            source, target, T = augmentation_for(self.kind)(source, target, T, rng)
+        pyramids = [build_pyramid(points, float(pre["voxel_size"]), int(pre["num_stages"]),
+                                  float(pre["radius_factor"]), list(pre["neighbor_limits"]))
+                    for points in (source, target)]
         return {"source": pyramids[0], "target": pyramids[1], "T_target_source": torch.as_tensor(T, dtype=torch.float32),
                 "index": int(index), "id": str(pair.get("id", index)), "category": str(pair["category"])}
 

@@ -57,6 +57,7 @@ def _transform(T: ArrayLike) -> np.ndarray:
 
 
 def _radius(radius: float) -> float:
+    """r_p as a float, or a ValueError when it is not a positive number."""
     if not np.isfinite(radius) or radius <= 0:
         raise ValueError(f"positive_radius must be a positive number of metres, got {radius}")
     return float(radius)
@@ -90,7 +91,24 @@ def _close_pairs(moved_p: np.ndarray, points_q: np.ndarray, radius: float) -> tu
 
 
 def _device(reference: ArrayLike) -> torch.device:
+    """Where the outputs go: the device of a tensor input, else the CPU."""
     return reference.device if isinstance(reference, torch.Tensor) else torch.device("cpu")
+
+
+def _patch_overlap(close_p: np.ndarray, close_q: np.ndarray, num_p_points: int, num_q_points: int,
+                   patches_p: tuple[np.ndarray, np.ndarray, int],
+                   patches_q: tuple[np.ndarray, np.ndarray, int]) -> np.ndarray:
+    """r_ij (Ns, Ms) from the close point pairs and the (patch, point) memberships, with sparse products."""
+    patch_p, member_p, num_p = patches_p
+    patch_q, member_q, num_q = patches_q
+    near = sparse.csr_matrix((np.ones(len(close_p)), (close_p, close_q)), shape=(num_p_points, num_q_points))
+    in_q = sparse.csr_matrix((np.ones(len(member_q)), (member_q, patch_q)), shape=(num_q_points, num_q))
+    has_partner = near @ in_q                       # (Nf, Ms): partners of point p inside patch j
+    has_partner.data[:] = 1.0                       # a point counts once, however many partners it has
+    in_p = sparse.csr_matrix((np.ones(len(member_p)), (patch_p, member_p)), shape=(num_p, num_p_points))
+    counts = np.asarray((in_p @ has_partner).todense(), dtype=np.float64)
+    sizes = np.bincount(patch_p, minlength=num_p).astype(np.float64)
+    return np.divide(counts, sizes[:, None], out=np.zeros_like(counts), where=sizes[:, None] > 0)
 
 
 def coarse_overlap_targets(fine_p: ArrayLike, fine_q: ArrayLike, patch_idx_p: ArrayLike, mask_p: ArrayLike,
@@ -102,25 +120,7 @@ def coarse_overlap_targets(fine_p: ArrayLike, fine_q: ArrayLike, patch_idx_p: Ar
     False. A patch without valid members has r = 0 in its row. The ratio counts points of P's patch, so r is not
     symmetric; ``r_ij > 0`` is (a close pair is close from either side).
     """
-    radius = _radius(positive_radius)
-    points_p, points_q = _points(fine_p, "fine_p"), _points(fine_q, "fine_q")
-    patch_p, member_p, num_p = _memberships(patch_idx_p, mask_p, len(points_p), "patch_idx_p")
-    patch_q, member_q, num_q = _memberships(patch_idx_q, mask_q, len(points_q), "patch_idx_q")
-    moved = apply_transform(_transform(T), points_p)
-    # Only points that belong to some patch can contribute: search among those alone.
-    used_p, used_q = np.unique(member_p), np.unique(member_q)
-    close_p, close_q = _close_pairs(moved[used_p], points_q[used_q], radius)
-    close_p, close_q = used_p[close_p], used_q[close_q]
-
-    near = sparse.csr_matrix((np.ones(len(close_p)), (close_p, close_q)), shape=(len(points_p), len(points_q)))
-    in_q = sparse.csr_matrix((np.ones(len(member_q)), (member_q, patch_q)), shape=(len(points_q), num_q))
-    has_partner = near @ in_q                       # (Nf, Ms): partners of point p inside patch j
-    has_partner.data[:] = 1.0                       # a point counts once, however many partners it has
-    in_p = sparse.csr_matrix((np.ones(len(member_p)), (patch_p, member_p)), shape=(num_p, len(points_p)))
-    counts = np.asarray((in_p @ has_partner).todense(), dtype=np.float64)
-    sizes = np.bincount(patch_p, minlength=num_p).astype(np.float64)
-    ratio = np.divide(counts, sizes[:, None], out=np.zeros_like(counts), where=sizes[:, None] > 0)
-    return torch.as_tensor(ratio, dtype=torch.float32, device=_device(fine_p))
+    return overlap_targets(fine_p, fine_q, patch_idx_p, mask_p, patch_idx_q, mask_q, T, positive_radius).coarse
 
 
 def point_overlap_targets(points_p: ArrayLike, points_q: ArrayLike, T: ArrayLike,
@@ -128,24 +128,32 @@ def point_overlap_targets(points_p: ArrayLike, points_q: ArrayLike, T: ArrayLike
     """Per-point ground-truth overlap: (N,) and (M,) bool, True where a partner in the other cloud is < r_p away."""
     radius = _radius(positive_radius)
     p, q = _points(points_p, "points_p"), _points(points_q, "points_q")
-    moved = apply_transform(_transform(T), p)
-    close_p, close_q = _close_pairs(moved, q, radius)
-    overlap_p = np.zeros(len(p), dtype=bool)
-    overlap_q = np.zeros(len(q), dtype=bool)
-    overlap_p[close_p] = True
-    overlap_q[close_q] = True
-    return (torch.as_tensor(overlap_p, device=_device(points_p)),
-            torch.as_tensor(overlap_q, device=_device(points_q)))
+    close_p, close_q = _close_pairs(apply_transform(_transform(T), p), q, radius)
+    return _flags(close_p, len(p), points_p), _flags(close_q, len(q), points_q)
+
+
+def _flags(indices: np.ndarray, size: int, reference: ArrayLike) -> torch.Tensor:
+    """A (size,) bool tensor, True at ``indices``, on the device of ``reference``."""
+    flags = np.zeros(size, dtype=bool)
+    flags[indices] = True
+    return torch.as_tensor(flags, device=_device(reference))
 
 
 def overlap_targets(fine_p: ArrayLike, fine_q: ArrayLike, patch_idx_p: ArrayLike, mask_p: ArrayLike,
                     patch_idx_q: ArrayLike, mask_q: ArrayLike, T: ArrayLike,
                     positive_radius: float) -> OverlapTargets:
-    """All targets of a pair at once: r_ij, superpoint overlap (rows / columns of r with r > 0), fine overlap."""
-    coarse = coarse_overlap_targets(fine_p, fine_q, patch_idx_p, mask_p, patch_idx_q, mask_q, T, positive_radius)
-    fine_overlap_p, fine_overlap_q = point_overlap_targets(fine_p, fine_q, T, positive_radius)
+    """All targets of a pair from one KD-tree search: r_ij, superpoint overlap (rows / columns of r with r > 0,
+    since a close pair is close from either side) and the per-point fine overlap."""
+    radius = _radius(positive_radius)
+    points_p, points_q = _points(fine_p, "fine_p"), _points(fine_q, "fine_q")
+    patches_p = _memberships(patch_idx_p, mask_p, len(points_p), "patch_idx_p")
+    patches_q = _memberships(patch_idx_q, mask_q, len(points_q), "patch_idx_q")
+    close_p, close_q = _close_pairs(apply_transform(_transform(T), points_p), points_q, radius)
+    ratio = _patch_overlap(close_p, close_q, len(points_p), len(points_q), patches_p, patches_q)
+    coarse = torch.as_tensor(ratio, dtype=torch.float32, device=_device(fine_p))
     positive = coarse > 0
-    return OverlapTargets(coarse, positive.any(dim=1), positive.any(dim=0), fine_overlap_p, fine_overlap_q)
+    return OverlapTargets(coarse, positive.any(dim=1), positive.any(dim=0), _flags(close_p, len(points_p), fine_p),
+                          _flags(close_q, len(points_q), fine_q))
 
 
 def gt_patch_pairs(coarse: torch.Tensor, max_pairs: int, generator: torch.Generator | None = None) -> torch.Tensor:

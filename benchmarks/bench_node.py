@@ -1,0 +1,160 @@
+"""The registration node under a steady stream: throughput, drops, latency and memory, from the node's outputs.
+
+An in-process node (fpfh_ransac on small clouds of the furnished test room, so the run takes a few minutes on a
+2-core CPU) receives N source/target pairs at a fixed rate over Fast DDS, each pair stamped with the wall clock
+when it is published. The probe records every ~/pose; the figures come from the node's outputs:
+
+- processed and dropped-by-reason counts (from /diagnostics; the pipeline must balance),
+- latency from the source stamp to the pose's arrival (median, p95),
+- the node's resident memory after a warm-up and after the last pair (growth in percent),
+- accuracy of the poses against the ground truth,
+- the ratio of the node's median latency to the bare registrar's median time on the same pairs, measured in the
+  same process (the node's overhead: conversion, pairing, queueing, publishing, DDS).
+
+Run: ``.venv/bin/python benchmarks/bench_node.py [--pairs 500] [--rate 4] [--points 4000] [--voxel 0.25]``
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+
+from node_harness import NodeHarness, Room, motion, wait_for  # noqa: E402  (test helpers, after sys.path)
+
+from flat_ros.geometry.transforms import rotation_error_deg, translation_error  # noqa: E402
+from flat_ros.io.pointcloud2 import create_xyz_cloud  # noqa: E402
+from flat_ros.registration.factory import build_registrar  # noqa: E402
+from flat_ros.ros.messages import matrix_from_pose, to_ns, to_time  # noqa: E402
+
+WARMUP_PAIRS = 20
+VARIANTS = 8
+
+
+def percentile(values: list[float], q: float) -> float:
+    """The q-th percentile (0..100) of ``values``."""
+    return float(np.percentile(np.asarray(values), q))
+
+
+def make_pairs(points: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """``VARIANTS`` (source, target, ground truth) triples of the room, each a fresh sample and motion."""
+    room = Room()
+    rng = np.random.default_rng(7)
+    pairs = []
+    for k in range(VARIANTS):
+        truth = motion(rng.uniform(-0.8, 0.8), rng.uniform(-0.4, 0.4), rng.uniform(-0.4, 0.4))
+        pairs.append((room.seen_from(truth, points, 2 * k + 1), room.sample(points, 2 * k), truth))
+    return pairs
+
+
+def bare_registrar_seconds(pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray]], voxel: float,
+                           repeats: int) -> float:
+    """Median time of the registrar alone on the benchmark's pairs (the baseline of the overhead ratio)."""
+    registrar = build_registrar("fpfh_ransac", voxel_size=voxel)
+    times = []
+    for k in range(repeats):
+        source, target, _ = pairs[k % len(pairs)]
+        start = time.perf_counter()
+        registrar.register(source, target)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def rss_mb(harness: NodeHarness) -> float:
+    """The node's resident memory as its /diagnostics report it, waiting for a report newer than now."""
+    count = len(harness.messages("diagnostics"))
+    assert wait_for(lambda: len(harness.messages("diagnostics")) > count + 1, 10.0), "no /diagnostics"
+    return float(harness.diagnostics("resources")["rss_mb"])
+
+
+def run(args: argparse.Namespace) -> int:
+    import rclpy
+
+    pairs = make_pairs(args.points)
+    baseline = bare_registrar_seconds(pairs, args.voxel, repeats=2 * VARIANTS)
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=args.domain)
+    harness = NodeHarness(context, {"mode": "pair", "voxel_size": args.voxel, "queue_size": args.queue_size,
+                                    "diagnostics_period": 0.5, "min_inliers": 10})
+    try:
+        harness.wait_connected()
+        messages = [(create_xyz_cloud(s, "lidar"), create_xyz_cloud(t, "map"), truth) for s, t, truth in pairs]
+        truths: dict[int, np.ndarray] = {}
+        period = 1.0 / args.rate
+        rss_start = None
+        start = time.perf_counter()
+        for k in range(args.pairs):
+            if k == WARMUP_PAIRS:
+                rss_start = rss_mb(harness)
+            source, target, truth = messages[k % len(messages)]
+            stamp_ns = time.time_ns()
+            source.header.stamp = target.header.stamp = to_time(stamp_ns)
+            truths[stamp_ns] = truth
+            harness.publishers["target"].publish(target)
+            harness.publishers["source"].publish(source)
+            delay = start + (k + 1) * period - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+        publish_s = time.perf_counter() - start
+        wait_for(lambda: sum(harness.node.engine.accounting().pending.values()) == 0, 60.0)
+        time.sleep(1.0)
+        rss_end = rss_mb(harness)
+        values = harness.diagnostics("pipeline")
+    finally:
+        harness.close()
+        context.try_shutdown()
+
+    arrivals = harness.messages("pose")
+    latencies, rot_err, trans_err = [], [], []
+    for pose, received_ns in zip(arrivals, harness.arrivals_ns["pose"]):
+        stamp_ns = to_ns(pose.header.stamp)
+        latencies.append((received_ns - stamp_ns) * 1e-9)
+        T, truth = matrix_from_pose(pose.pose), truths[stamp_ns]
+        rot_err.append(rotation_error_deg(T[:3, :3], truth[:3, :3]))
+        trans_err.append(translation_error(T[:3, 3], truth[:3, 3]))
+    dropped = {k[len("source_dropped_"):]: int(v) for k, v in values.items() if k.startswith("source_dropped_")}
+    processed = int(values.get("source_registered", 0))
+    accurate = sum(r < 5.0 and t < 0.3 for r, t in zip(rot_err, trans_err))
+    median_latency = statistics.median(latencies) if latencies else float("nan")
+    print(f"node benchmark: {args.pairs} pairs at {args.rate:g} Hz ({publish_s:.1f} s), {args.points} points per "
+          f"cloud, fpfh_ransac voxel {args.voxel} m, queue_size {args.queue_size}")
+    print(f"  inputs: {values.get('source_received')} sources, {values.get('target_received')} targets; "
+          f"pipeline balanced: {values.get('balanced')}")
+    print(f"  processed: {processed}; poses received: {len(arrivals)}; dropped by reason: {dropped or 'none'}")
+    if latencies:
+        print(f"  latency source stamp -> pose: median {median_latency * 1e3:.1f} ms, "
+              f"p95 {percentile(latencies, 95) * 1e3:.1f} ms, max {max(latencies) * 1e3:.1f} ms")
+        print(f"  accuracy: {accurate}/{len(arrivals)} poses within 5 deg / 0.3 m; median errors "
+              f"{statistics.median(rot_err):.2f} deg, {statistics.median(trans_err) * 100:.1f} cm")
+    print(f"  bare registrar (same process, same pairs): median {baseline * 1e3:.1f} ms; "
+          f"node latency / registrar time = {median_latency / baseline:.2f}")
+    if rss_start is not None:
+        print(f"  node resident memory: {rss_start:.1f} MiB after {WARMUP_PAIRS} pairs, {rss_end:.1f} MiB after "
+              f"{args.pairs} pairs ({(rss_end / rss_start - 1) * 100:+.1f} %)")
+    return 0 if values.get("balanced") == "True" else 1
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--pairs", type=int, default=500, help="pairs to publish (default 500)")
+    parser.add_argument("--rate", type=float, default=4.0, help="pairs per second (default 4)")
+    parser.add_argument("--points", type=int, default=4000, help="points per cloud (default 4000)")
+    parser.add_argument("--voxel", type=float, default=0.25, help="fpfh_ransac voxel size in m (default 0.25)")
+    parser.add_argument("--queue-size", type=int, default=5, help="node queue_size (default 5)")
+    parser.add_argument("--domain", type=int, default=101, help="ROS domain id (default 101; tests use 1-100)")
+    args = parser.parse_args()
+    if args.pairs <= WARMUP_PAIRS or args.rate <= 0:
+        parser.error(f"--pairs must exceed {WARMUP_PAIRS} and --rate must be positive")
+    return run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
