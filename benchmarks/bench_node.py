@@ -6,7 +6,8 @@ when it is published. The probe records every ~/pose; the figures come from the 
 
 - processed and dropped-by-reason counts (from /diagnostics; the pipeline must balance),
 - latency from the source stamp to the pose's arrival (median, p95),
-- the node's resident memory after a warm-up and after the last pair (growth in percent),
+- the node's resident memory after a warm-up and after the last pair (growth in percent; the probe keeps only the
+  poses, so that what it records does not count as the node's growth),
 - accuracy of the poses against the ground truth,
 - the ratio of the node's median latency to the bare registrar's median time on the same pairs, measured in the
   same process (the node's overhead: conversion, pairing, queueing, publishing, DDS).
@@ -83,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=args.domain)
     harness = NodeHarness(context, {"mode": "pair", "voxel_size": args.voxel, "queue_size": args.queue_size,
-                                    "diagnostics_period": 0.5, "min_inliers": 10})
+                                    "diagnostics_period": 0.5, "min_inliers": 10}, record=("pose",))
     try:
         harness.wait_connected()
         messages = [(create_xyz_cloud(s, "lidar"), create_xyz_cloud(t, "map"), truth) for s, t, truth in pairs]

@@ -1,8 +1,9 @@
 """Full geometric transformer speed: FLAT's fully-geometric cross-attention against vanilla cross-attention.
 
 Two indoor-like superpoint clouds (``--points`` each, default 300: floor and two walls of a 4 x 3 x 2.5 m room,
-seeded) and random coarse features of the preset's ``backbone.coarse_dim``. In the same process and alternating
-run by run, under ``torch.inference_mode()`` with ``model.eval()``:
+seeded) or, with ``--real``, the superpoints (coarsest pyramid stage of the preset) of the first indoor pair of
+``../shared/data/real``; random coarse features of the preset's ``backbone.coarse_dim``. In the same process and
+alternating run by run, under ``torch.inference_mode()`` with ``model.eval()``:
 
 * ``full``: ``FullGeometricTransformer.forward`` (cross geometry with the GW plan, both embeddings, all blocks);
 * ``vanilla``: ``FullGeometricTransformer.encode(..., geometry=None)``: the same blocks and self-attention
@@ -15,12 +16,13 @@ vanilla (target <= 30 %), and the peak resident memory added by one full forward
 it through ``/proc/self/clear_refs``; falls back to the process peak elsewhere). The machine is shared: compare
 the ratio, which both sides of the same run share, more than absolute times.
 
-Run: ``.venv/bin/python benchmarks/bench_transformer.py [--preset indoor] [--points 300] [--repeats 10]
+Run: ``.venv/bin/python benchmarks/bench_transformer.py [--preset indoor] [--points 300 | --real] [--repeats 10]
 [--threads 2]``
 """
 from __future__ import annotations
 
 import argparse
+import json
 import resource
 import statistics
 import time
@@ -31,8 +33,11 @@ import numpy as np
 import torch
 
 from flat_ros.config import load_config
+from flat_ros.geometry.pyramid import stage_points
 from flat_ros.model.cross_geometry import compute_cross_geometry
 from flat_ros.model.transformer import FullGeometricTransformer
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 
 
 def room_superpoints(rng: np.random.Generator, n: int) -> torch.Tensor:
@@ -43,6 +48,17 @@ def room_superpoints(rng: np.random.Generator, n: int) -> torch.Tensor:
                    np.where((face == 1)[:, None], np.c_[u[:, 0] * 4.0, np.zeros(n), u[:, 1] * 2.5],
                             np.c_[np.zeros(n), u[:, 0] * 3.0, u[:, 1] * 2.5]))
     return torch.from_numpy(pts + rng.normal(scale=0.05, size=pts.shape)).float()
+
+
+def real_superpoints(preprocessing: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """Superpoints of the source and target of the first indoor pair of ``../shared/data/real``."""
+    pair = next(p for p in json.loads((REAL / "pairs.json").read_text()) if p["category"].startswith("indoor"))
+    clouds = []
+    for key in ("source", "target"):
+        stages = stage_points(np.load(REAL / pair[key]), float(preprocessing["voxel_size"]),
+                              int(preprocessing["num_stages"]))
+        clouds.append(torch.from_numpy(np.asarray(stages[-1], dtype=np.float32)))
+    return clouds[0], clouds[1]
 
 
 def read_status_kb(field: str) -> float | None:
@@ -74,7 +90,8 @@ def added_peak_mb(function: Callable[[], object]) -> float:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="indoor")
-    parser.add_argument("--points", type=int, default=300, help="superpoints per cloud (N = M)")
+    parser.add_argument("--points", type=int, default=300, help="synthetic superpoints per cloud (N = M)")
+    parser.add_argument("--real", action="store_true", help="superpoints of the first real indoor pair instead")
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
@@ -84,8 +101,12 @@ def main() -> int:
     input_dim = int(cfg["backbone"]["coarse_dim"])
     model = FullGeometricTransformer(cfg["transformer"], cfg["cross_geometry"], input_dim).eval()
     rng = np.random.default_rng(0)
-    points_p, points_q = room_superpoints(rng, args.points), room_superpoints(rng, args.points)
-    feats_p, feats_q = torch.randn(args.points, input_dim), torch.randn(args.points, input_dim)
+    if args.real:
+        points_p, points_q = real_superpoints(cfg["preprocessing"])
+    else:
+        points_p, points_q = room_superpoints(rng, args.points), room_superpoints(rng, args.points)
+    n, m = points_p.shape[0], points_q.shape[0]
+    feats_p, feats_q = torch.randn(n, input_dim), torch.randn(m, input_dim)
 
     def full() -> object:
         return model(points_p, points_q, feats_p, feats_q)
@@ -117,8 +138,9 @@ def main() -> int:
         peak_full = added_peak_mb(full)
         peak_vanilla = added_peak_mb(vanilla)
 
-    n, k, hidden = args.points, int(cfg["cross_geometry"]["num_neighbors"]), int(cfg["transformer"]["hidden_dim"])
-    print(f"preset {args.preset}: N = M = {n} superpoints, hidden {hidden}, embedding "
+    k, hidden = int(cfg["cross_geometry"]["num_neighbors"]), int(cfg["transformer"]["hidden_dim"])
+    source = "real indoor pair" if args.real else "synthetic room"
+    print(f"preset {args.preset}, {source}: N = {n}, M = {m} superpoints, hidden {hidden}, embedding "
           f"{cfg['transformer']['embedding_dim']}, blocks {cfg['transformer']['blocks']}, {args.threads} threads, "
           f"{args.repeats} repeats")
     print(f"{'stage':32s} {'wall ms':>9s} {'cpu ms':>9s}")
@@ -130,7 +152,7 @@ def main() -> int:
           f"(cross-geometric overhead {100 * (wall_ratio - 1):.0f} % wall, {100 * (cpu_ratio - 1):.0f} % cpu; "
           f"target <= 30 %)")
     print(f"peak memory added by one forward: full {peak_full:.0f} MB, vanilla {peak_vanilla:.0f} MB "
-          f"(a literal N x M x k x hidden float32 angle tensor alone would be {n * n * k * hidden * 4 / 2**20:.0f} MB)")
+          f"(a literal N x M x k x hidden float32 angle tensor alone would be {n * m * k * hidden * 4 / 2**20:.0f} MB)")
     return 0
 
 

@@ -54,7 +54,9 @@ patches:
 fine_matching:
   sinkhorn_iterations: 100
   min_score: 0.0                   # drop fine correspondences scored below this
-  dustbin_init: 1.0                # initial dustbin score (learnable), as GeoTransformer
+  feature_score: unit_distance     # unit_distance (paper; the circle-loss distance) | dot (GeoTransformer)
+  temperature: 0.1                 # fixed temperature of unit_distance
+  dustbin_init: -7.5               # dustbin score: break-even distance 0.75, between the circle margins
 estimation:
   method: lgr                      # lgr (local-to-global) or ransac
   acceptance_radius: 0.6           # inlier threshold (m)

@@ -52,6 +52,7 @@ class StampedCloud:
 class Job:
     """A registration to run: ``source`` onto ``target``.
 
+    In sequential mode the target is bound to the current keyframe when the worker takes the job;
     ``world_T_keyframe`` is the accumulated pose of the keyframe (sequential mode only); ``initial_guess`` is the
     last accepted keyframe-relative motion, a hint for refinement.
     """

@@ -104,13 +104,14 @@ class NodeHarness:
     """A live registration node plus a probe that feeds it and records its outputs.
 
     ``overrides`` are node parameters (qos_overrides included, by their full names); ``input_qos`` is the QoS
-    profile of the probe's publishers (reliable, depth 50 unless given).
+    profile of the probe's publishers (reliable, depth 50 unless given); ``record`` names the outputs to subscribe
+    to and keep (all unless given; /diagnostics always).
     """
 
     NAMESPACE = "/test"
 
     def __init__(self, context: Any, overrides: dict[str, Any], registrar: Any = None,
-                 input_qos: Any = None) -> None:
+                 input_qos: Any = None, record: tuple[str, ...] | None = None) -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped, TransformStamped
@@ -132,8 +133,10 @@ class NodeHarness:
         outputs = {"pose": PoseStamped, "pose_with_covariance": PoseWithCovarianceStamped,
                    "transform": TransformStamped, "correspondences": PointCloud2, "quality": DiagnosticArray,
                    "accumulated_pose": PoseStamped}
-        for name, msg_type in outputs.items():
+        self._output_subscriptions = [
             self.probe.create_subscription(msg_type, f"{self.base}/{name}", self._recorder(name), 50)
+            for name, msg_type in outputs.items() if record is None or name in record
+            if name != "accumulated_pose" or self.node.pub_accumulated is not None]
         self.probe.create_subscription(DiagnosticArray, "/diagnostics", self._recorder("diagnostics"), 50)
         qos = input_qos or QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
         self.publishers = {role: self.probe.create_publisher(PointCloud2, f"{self.base}/{role}", qos)
@@ -158,10 +161,9 @@ class NodeHarness:
             return list(self.received[name])
 
     def wait_connected(self, timeout: float = 10.0) -> None:
-        """Block until the node subscribes to every probe publisher and the probe to the node's pose."""
+        """Block until the node subscribes to every probe publisher and the probe to every recorded output."""
         ok = wait_for(lambda: all(p.get_subscription_count() > 0 for p in self.publishers.values())
-                      and self.node.pub_pose.get_subscription_count() > 0
-                      and self.node.pub_quality.get_subscription_count() > 0, timeout)
+                      and all(s.get_publisher_count() > 0 for s in self._output_subscriptions), timeout)
         assert ok, "DDS discovery between the probe and the node did not complete"
 
     def send(self, role: str, msg: Any, timeout: float = 10.0) -> None:

@@ -10,8 +10,7 @@ import torch
 
 from flat_ros.config import load_config
 from flat_ros.geometry.transforms import random_rotation
-from flat_ros.model.cross_geometry import (compute_cross_geometry, entropic_gromov_wasserstein, plan_similarity)
-
+from flat_ros.model.cross_geometry import compute_cross_geometry, entropic_gromov_wasserstein, plan_similarity
 
 
 @pytest.fixture(autouse=True, scope="module")

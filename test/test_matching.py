@@ -295,6 +295,22 @@ def test_fine_matcher_matches_identical_patches(cfg):
         matcher(feats, feats, mask[:, :5], mask)
 
 
+def test_fine_scores_unit_distance_ignores_norms_and_dot_is_geotransformers(cfg):
+    torch.manual_seed(10)
+    feats_p, feats_q = torch.randn(2, 6, 16), torch.randn(2, 7, 16)
+    mask_p, mask_q = torch.ones(2, 6, dtype=torch.bool), torch.ones(2, 7, dtype=torch.bool)
+    matcher = FineMatcher(cfg["fine_matching"])
+    assert matcher.feature_score == "unit_distance"
+    scaled = matcher(feats_p * torch.rand(2, 6, 1) * 10, feats_q * torch.rand(2, 7, 1) * 10, mask_p, mask_q)
+    assert torch.allclose(matcher(feats_p, feats_q, mask_p, mask_q), scaled, atol=1e-4)
+    dot = FineMatcher(dict(cfg["fine_matching"], feature_score="dot"))
+    expected = log_optimal_transport(feats_p @ feats_q.transpose(1, 2) / 4.0, dot.sinkhorn.dustbin,
+                                     dot.sinkhorn.num_iterations)
+    assert torch.allclose(dot(feats_p, feats_q, mask_p, mask_q), expected, atol=1e-5)
+    with pytest.raises(ValueError, match="feature_score"):
+        FineMatcher(dict(cfg["fine_matching"], feature_score="cosine"))
+
+
 def test_fine_matcher_without_coarse_pairs(cfg):
     matcher = FineMatcher(cfg["fine_matching"])
     feats, mask = torch.randn(0, 8, 32), torch.ones(0, 8, dtype=torch.bool)

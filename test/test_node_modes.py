@@ -3,9 +3,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from sensor_msgs.msg import PointCloud2
+from visualization_msgs.msg import Marker, MarkerArray
 
 from flat_ros.geometry.transforms import apply_transform, invert_transform
-from flat_ros.io.pointcloud2 import read_points
+from flat_ros.io.pointcloud2 import read_points, read_xyz
 from flat_ros.ros.messages import CORRESPONDENCE_FIELDS, matrix_from_pose, to_ns
 from node_harness import ROOM_POINTS, ROOM_VOXEL, Room, assert_close, harnesses, motion, stamp, wait_for
 
@@ -100,3 +102,27 @@ def test_sequential_mode_keyframes_and_accumulated_pose(harness_factory, room: R
     assert (transform.header.frame_id, transform.child_frame_id) == ("odom", "velodyne")
     counts = harness.node.engine.accounting()
     assert counts.outcomes["source"] == {"keyframe": 1, "registered": 3}
+
+
+def test_aligned_cloud_and_markers_for_subscribers(harness_factory, room: Room) -> None:
+    harness = harness_factory(mode="pair", max_marker_lines=50)
+    received: dict[str, list] = {"aligned": [], "markers": []}
+    harness.probe.create_subscription(PointCloud2, f"{harness.base}/aligned", received["aligned"].append, 10)
+    harness.probe.create_subscription(MarkerArray, f"{harness.base}/markers", received["markers"].append, 10)
+    assert wait_for(lambda: harness.node.pub_aligned.get_subscription_count() > 0
+                    and harness.node.pub_markers.get_subscription_count() > 0, 10.0)
+    truth = motion(0.4, -0.3, 0.2)
+    target = room.sample(ROOM_POINTS, 1)
+    source = room.seen_from(truth, 5000, 2)
+    harness.send_points("target", target, stamp(3.0), "map")
+    harness.send_points("source", source, stamp(3.0), "lidar")
+    assert wait_for(lambda: received["aligned"] and received["markers"], 20.0)
+    aligned = received["aligned"][0]
+    assert aligned.header.frame_id == "map" and to_ns(aligned.header.stamp) == stamp(3.0)
+    # The aligned source lies on the room: its points match the moved source by the pose the node published.
+    T = matrix_from_pose(harness.messages("pose")[0].pose)
+    np.testing.assert_allclose(read_xyz(aligned), apply_transform(T, source), atol=1e-5)
+    assert np.median(np.linalg.norm(read_xyz(aligned) - apply_transform(truth, source), axis=1)) < 0.15
+    marker = received["markers"][0].markers[0]
+    assert marker.type == Marker.LINE_LIST and marker.header.frame_id == "map"
+    assert len(marker.points) == 2 * 50 and len(marker.colors) == 2 * 50

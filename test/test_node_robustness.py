@@ -6,12 +6,13 @@ import pytest
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
 from std_srvs.srv import SetBool, Trigger
 
 from flat_ros.io.pointcloud2 import create_cloud, create_xyz_cloud
 from flat_ros.registration.factory import build_registrar
-from flat_ros.ros.messages import matrix_from_pose, to_ns
-from flat_ros.ros.node import RegistrationNode
+from flat_ros.ros.messages import matrix_from_pose, to_ns, to_time
+from flat_ros.ros.node import EventLog, RegistrationNode
 from node_harness import (ROOM_POINTS, ROOM_VOXEL, NodeHarness, Room, assert_close, harnesses, motion, stamp,
                           wait_for)
 
@@ -239,3 +240,29 @@ def test_enable_and_reset_services(harness_factory, room: Room) -> None:
     harness.send_points("source", room.sample(3000, 3), stamp(1.5), "lidar")  # stamps may restart after a reset
     values = pipeline_when(harness, lambda v: v.get("source_keyframe") == "2")
     assert values["source_dropped_disabled"] == "1"
+
+
+def test_use_sim_time_drives_timers_and_stamps(harness_factory) -> None:
+    harness = harness_factory(mode="pair", use_sim_time=True)
+    clock = harness.probe.create_publisher(Clock, "/clock", 10)
+    assert wait_for(lambda: clock.get_subscription_count() > 0, 10.0)
+    seen_before = len(harness.messages("diagnostics"))
+    for k in range(20):
+        clock.publish(Clock(clock=to_time(stamp(5000.0 + 0.1 * k))))
+        if wait_for(lambda: len(harness.messages("diagnostics")) > seen_before, 0.1):
+            break
+    stamps = [to_ns(array.header.stamp) for array in harness.messages("diagnostics")[seen_before:]]
+    assert stamps and all(stamp(5000.0) <= s <= stamp(5002.0) for s in stamps)  # simulated, not wall-clock time
+
+
+def test_event_log_logs_each_kind_once_then_throttles() -> None:
+    logged: list[str] = []
+    events = EventLog(logged.append, throttle_s=3600.0)
+    for _ in range(3):
+        events.report("empty_cloud", "source cloud is empty")
+    events.report("malformed", "bad data length", count=2)
+    assert logged == ["[empty_cloud] source cloud is empty; total 1", "[malformed] bad data length; total 2"]
+    assert events.counts() == {"empty_cloud": 3, "malformed": 2}
+    events._throttle_s = 0.0
+    events.report("empty_cloud", "source cloud is empty")
+    assert logged[-1] == "[empty_cloud] source cloud is empty (2 more since the last report); total 4"

@@ -100,19 +100,24 @@ class _OverlapMeter:
 
 def _search_overlap(render: Callable[[float], _Candidate | None], meter: _OverlapMeter, bounds: tuple[float, float],
                     goal: float, overlap_range: tuple[float, float], iterations: int = 7) -> _Candidate | None:
-    """Bisect a displacement parameter (overlap falls as it grows) until the overlap is near ``goal``.
+    """Search a displacement parameter (overlap falls as it grows) for an overlap near ``goal``.
 
+    Regula falsi (Illinois variant) on a shrinking bracket: the next parameter interpolates the overlaps measured at
+    the bracket ends (1 and 0 assumed before any is measured), kept within the bracket's middle 80 % so that it
+    always shrinks; an end that stays put twice has its overlap pulled halfway to the goal, against slow creeping.
     ``render`` returns None for an unusable viewpoint (inside furniture, too few points: treated as too little
-    overlap). The first candidate within
-    ``tolerance`` of the goal and inside the range wins; otherwise the in-range candidate closest to the goal.
+    overlap). The first candidate within ``tolerance`` of the goal and inside the range wins; otherwise the
+    in-range candidate closest to the goal.
     """
     lo_range, hi_range = overlap_range
     tolerance = max(0.03, (hi_range - lo_range) / 10)
     margin = 0.05
-    lo, hi = bounds
+    (lo, hi), (overlap_lo, overlap_hi) = bounds, (1.0, 0.0)
     best: _Candidate | None = None
+    last_moved = ""
     for _ in range(iterations):
-        mid = (lo + hi) / 2
+        fraction = (overlap_lo - goal) / max(overlap_lo - overlap_hi, 1e-6)
+        mid = lo + float(np.clip(fraction, 0.1, 0.9)) * (hi - lo)
         candidate = render(mid)
         overlap = meter.estimate(candidate) if candidate is not None else 0.0
         if candidate is not None and lo_range - margin <= overlap <= hi_range + margin:
@@ -122,10 +127,16 @@ def _search_overlap(render: Callable[[float], _Candidate | None], meter: _Overla
                     best = candidate
                 if abs(overlap - goal) <= tolerance:
                     break
-        if overlap > goal:
-            lo = mid
+        moved = "lo" if overlap > goal else "hi"
+        if moved == "lo":
+            lo, overlap_lo = mid, overlap
+            if last_moved == "lo":   # Illinois step: pull the stale end towards the goal
+                overlap_hi = goal + (overlap_hi - goal) / 2
         else:
-            hi = mid
+            hi, overlap_hi = mid, overlap
+            if last_moved == "hi":
+                overlap_lo = goal + (overlap_lo - goal) / 2
+        last_moved = moved
     return best
 
 

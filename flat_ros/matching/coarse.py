@@ -27,13 +27,14 @@ SECTION = "coarse_matching"
 
 
 def unit_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Pairwise Euclidean distances (N, M) between the L2-normalised rows of a (N, D) and b (M, D).
+    """Pairwise Euclidean distances (..., N, M) between the L2-normalised rows of a (..., N, D) and b (..., M, D).
 
     A zero row normalises to the zero vector (distance 1 to every unit vector) instead of NaN.
     """
     a = F.normalize(a, dim=-1)
     b = F.normalize(b, dim=-1)
-    squared = (a * a).sum(-1)[:, None] + (b * b).sum(-1)[None, :] - 2.0 * a @ b.T
+    squared = ((a * a).sum(-1)[..., :, None] + (b * b).sum(-1)[..., None, :]
+               - 2.0 * a @ b.transpose(-1, -2))
     return squared.clamp(min=_MIN_SQUARED_DISTANCE).sqrt()
 
 

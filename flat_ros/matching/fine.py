@@ -1,11 +1,20 @@
 """Fine (point) matching inside every coarse pair of patches by dustbin optimal transport (paper Sec. 3.3).
 
-For the b-th coarse pair, the K source-patch features and the K' target-patch features give scores
-``f_k . f_l / sqrt(C)``; padded patch members are masked out and Sinkhorn with a learnable dustbin (shared
-``sinkhorn.py``) gives a log assignment. ``extract`` keeps the best-scoring entry of every row and of every column
-of the real block (the dustbin is not a candidate), takes the union over rows and columns without duplicates, and
-concatenates the pairs of all patches. Each correspondence remembers its patch pair, which local-to-global
-registration needs to form one hypothesis per pair.
+For the b-th coarse pair, the K source-patch features and the K' target-patch features give a score matrix;
+padded patch members are masked out and Sinkhorn with a learnable dustbin (shared ``sinkhorn.py``) gives a log
+assignment. Two scores, chosen by ``fine_matching.feature_score``:
+
+* ``unit_distance`` (the presets' choice): ``-|f_k/|f_k| - f_l/|f_l|| / temperature``. The paper matches the
+  patches "in the manner of the coarse level", whose cost is this distance of normalised features, and its fine
+  loss (the circle loss) trains exactly this distance, while nothing trains the raw feature norms or the fine
+  assignment.
+* ``dot`` (GeoTransformer): ``f_k . f_l / sqrt(C)`` on the raw features; GeoTransformer trains it through a loss
+  on the fine assignment itself, which FLAT does not have.
+
+``extract`` keeps the best-scoring entry of every row and of every column of the real block (the dustbin is not a
+candidate), takes the union over rows and columns without duplicates, and concatenates the pairs of all patches.
+Each correspondence remembers its patch pair, which local-to-global registration needs to form one hypothesis per
+pair.
 """
 from __future__ import annotations
 
@@ -16,9 +25,11 @@ import torch
 from torch import nn
 
 from flat_ros.matching import config_value
+from flat_ros.matching.coarse import unit_distance
 from flat_ros.matching.sinkhorn import DustbinSinkhorn
 
 SECTION = "fine_matching"
+FEATURE_SCORES = ("unit_distance", "dot")
 
 
 def _check_patches(feats_or_points: torch.Tensor, mask: torch.Tensor, name: str) -> None:
@@ -33,8 +44,9 @@ def _check_patches(feats_or_points: torch.Tensor, mask: torch.Tensor, name: str)
 class FineMatcher(nn.Module):
     """Patch-to-patch matcher built from the ``fine_matching`` section of a preset.
 
-    Keys: ``sinkhorn_iterations``, ``min_score`` (fine correspondences scoring below it are dropped) and
-    ``dustbin_init`` (initial dustbin score, learnable).
+    Keys: ``sinkhorn_iterations``, ``min_score`` (fine correspondences scoring below it are dropped),
+    ``dustbin_init`` (initial dustbin score, learnable), ``feature_score`` (``unit_distance`` or ``dot``, see the
+    module docstring) and ``temperature`` (fixed, > 0; used by ``unit_distance``).
     """
 
     def __init__(self, cfg: dict[str, Any]) -> None:
@@ -42,6 +54,13 @@ class FineMatcher(nn.Module):
         self.min_score = float(config_value(cfg, SECTION, "min_score"))
         if not 0.0 <= self.min_score <= 1.0:
             raise ValueError(f"fine_matching.min_score must lie in [0, 1], got {self.min_score}")
+        self.feature_score = str(config_value(cfg, SECTION, "feature_score"))
+        if self.feature_score not in FEATURE_SCORES:
+            raise ValueError(f"fine_matching.feature_score must be one of {FEATURE_SCORES}, "
+                             f"got '{self.feature_score}'")
+        self.temperature = float(config_value(cfg, SECTION, "temperature"))
+        if not self.temperature > 0.0:
+            raise ValueError(f"fine_matching.temperature must be positive, got {self.temperature}")
         self.sinkhorn = DustbinSinkhorn(int(config_value(cfg, SECTION, "sinkhorn_iterations")),
                                         float(config_value(cfg, SECTION, "dustbin_init")))
 
@@ -53,7 +72,10 @@ class FineMatcher(nn.Module):
         if feats_p.shape[0] != feats_q.shape[0] or feats_p.shape[2] != feats_q.shape[2]:
             raise ValueError("source and target patches must agree in batch size and channels, got "
                              f"{tuple(feats_p.shape)} and {tuple(feats_q.shape)}")
-        scores = torch.einsum("bkc,blc->bkl", feats_p, feats_q) / math.sqrt(feats_p.shape[2])
+        if self.feature_score == "dot":
+            scores = torch.einsum("bkc,blc->bkl", feats_p, feats_q) / math.sqrt(feats_p.shape[2])
+        else:
+            scores = -unit_distance(feats_p, feats_q) / self.temperature
         return self.sinkhorn(scores, mask_p, mask_q)
 
     @torch.no_grad()

@@ -78,6 +78,8 @@ def log_optimal_transport(scores: torch.Tensor, dustbin: torch.Tensor, num_itera
     valid_cols = torch.cat([cols, torch.ones(batch, 1, dtype=torch.bool, device=device)], dim=1)
     valid = valid_rows[:, :, None] & valid_cols[:, None, :]
     couplings = couplings.masked_fill(~valid, LOG_ZERO)
+    if batch == 0:
+        return couplings
 
     n_valid = rows.sum(dim=1).to(dtype)
     m_valid = cols.sum(dim=1).to(dtype)
@@ -85,8 +87,6 @@ def log_optimal_transport(scores: torch.Tensor, dustbin: torch.Tensor, num_itera
     log_mu = _log_marginal(rows, m_valid, log_total)
     log_nu = _log_marginal(cols, n_valid, log_total)
 
-    if batch == 0:
-        return couplings
     potentials = None
     if method == "auto" and _dynamic_range(couplings, valid) <= SCALING_MAX_RANGE:
         potentials = _scaling_potentials(couplings, valid, valid_rows, valid_cols, log_mu, log_nu, num_iterations)
@@ -152,7 +152,7 @@ def _log_marginal(mask: torch.Tensor, dustbin_mass: torch.Tensor, log_total: tor
 
 
 class DustbinSinkhorn(nn.Module):
-    """Log-domain Sinkhorn with one learnable dustbin score (see the module docstring for the marginals)."""
+    """Dustbin optimal transport with one learnable dustbin score (see the module docstring for the marginals)."""
 
     def __init__(self, num_iterations: int, dustbin_init: float) -> None:
         super().__init__()

@@ -27,13 +27,14 @@ Conventions fixed here (the paper is silent on them):
   each outer iteration linearises the GW energy at the current plan S (POT's ``gwggrad``:
   ``2 (rowmean((C^P)^2) + colmean((C^Q)^2) - 2 C^P S C^Q)``, evaluated through the rank-8 factors of the
   squared-distance costs) and projects it on the uniform marginals with log-stabilised Sinkhorn, the potentials
-  warm-started from the previous outer iteration. The iterations run without gradient; then one more linearisation and one Sinkhorn
-  projection pair are taken WITH gradient from the converged (detached) plan and potentials. That final step is a
-  one-step approximation of the implicit gradient and is how the learnable alpha receives a gradient.
+  warm-started from the previous outer iteration. The iterations run without gradient; then one more
+  linearisation and one Sinkhorn projection pair are taken WITH gradient from the converged (detached) plan and
+  potentials. That final step is a one-step approximation of the implicit gradient and is how the learnable alpha
+  receives a gradient.
 * Similarity: ``s = S * max(N, M)``. With uniform marginals every plan entry is at most ``min(1/N, 1/M)``, so
   s lies in [0, 1] by construction (a clamp only absorbs round-off) and ``1 - s`` in [0, 1].
 * Cross angles: ``theta^x_ij`` in radians in [0, pi]; where either vector is ~0 (two eigen features coincide) the
-  angle is defined as 0.
+  product of norms is floored at 1e-12, so the angle tends to 90 degrees (finite, never NaN).
 """
 from __future__ import annotations
 
@@ -191,6 +192,21 @@ def _factors(embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.cat([sq, ones, -2.0 * z], dim=1), torch.cat([ones, sq, z], dim=1)
 
 
+def _gw_terms(embedding_p: torch.Tensor, embedding_q: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """What the GW linearisation needs: ``rowmean((C^P)^2) + colmean((C^Q)^2)`` (N, M) and the factors of both
+    costs (uniform marginals)."""
+    const = (squared_distances(embedding_p).square().mean(dim=1, keepdim=True)
+             + squared_distances(embedding_q).square().mean(dim=1)[None, :])
+    return (const, *_factors(embedding_p), *_factors(embedding_q))
+
+
+def _gw_linearisation(terms: tuple[torch.Tensor, ...], plan: torch.Tensor) -> torch.Tensor:
+    """Gradient of the GW energy at ``plan`` (POT's ``gwggrad``): ``2 (const - 2 C^P plan C^Q)`` (N, M)."""
+    const, left_p, right_p, left_q, right_q = terms
+    core = (right_p.T @ plan) @ right_q                                           # (d + 2, d' + 2)
+    return 2.0 * (const - 2.0 * (left_p @ core) @ left_q.T)
+
+
 def entropic_gromov_wasserstein(embedding_p: torch.Tensor, embedding_q: torch.Tensor, epsilon: float,
                                 outer_iterations: int, sinkhorn_iterations: int) -> torch.Tensor:
     """Entropic square-loss GW plan (N, M), uniform marginals, between the metric spaces whose costs are the
@@ -204,25 +220,13 @@ def entropic_gromov_wasserstein(embedding_p: torch.Tensor, embedding_q: torch.Te
         raise ValueError(f"GW needs epsilon > 0 and >= 1 iterations, got epsilon={epsilon}, "
                          f"outer={outer_iterations}, sinkhorn={sinkhorn_iterations}")
     n, m = embedding_p.shape[0], embedding_q.shape[0]
-
-    def linearisation(const: torch.Tensor, left_p: torch.Tensor, right_p: torch.Tensor, left_q: torch.Tensor,
-                      right_q: torch.Tensor, plan: torch.Tensor) -> torch.Tensor:
-        """Gradient of the GW energy at ``plan`` (POT's ``gwggrad``): ``2 (const - 2 C^P plan C^Q)``."""
-        core = (right_p.T @ plan) @ right_q                                       # (d + 2, d' + 2)
-        return 2.0 * (const - 2.0 * (left_p @ core) @ left_q.T)
-
-    def terms(emb_p: torch.Tensor, emb_q: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        const = (squared_distances(emb_p).square().mean(dim=1, keepdim=True)
-                 + squared_distances(emb_q).square().mean(dim=1)[None, :])
-        return (const, *_factors(emb_p), *_factors(emb_q))
-
     with torch.no_grad():
-        fixed = terms(embedding_p.detach(), embedding_q.detach())
+        fixed = _gw_terms(embedding_p.detach(), embedding_q.detach())
         plan = embedding_p.new_full((n, m), 1.0 / (n * m))
         f, g = embedding_p.new_zeros(n), embedding_p.new_zeros(m)
         for _ in range(outer_iterations):
-            f, g, plan = _sinkhorn(linearisation(*fixed, plan), epsilon, f, g, sinkhorn_iterations)
-    lin = linearisation(*terms(embedding_p, embedding_q), plan)
+            f, g, plan = _sinkhorn(_gw_linearisation(fixed, plan), epsilon, f, g, sinkhorn_iterations)
+    lin = _gw_linearisation(_gw_terms(embedding_p, embedding_q), plan)
     return _sinkhorn(lin, epsilon, f, g, 1)[2]
 
 
@@ -244,23 +248,24 @@ def cross_angles(features_a: torch.Tensor, features_b: torch.Tensor, neighbors_a
     """``theta^x_ij`` as a (k, Na, Nb) tensor: slot x holds the angle between ``f_ai - f_bj`` and ``f_x - f_bj``
     for the x-th neighbour of a_i (masked slots use the nearest neighbour: harmless for the maximum over x).
 
-    Computed from Gram matrices of the features, centred on their joint mean to limit cancellation.
+    Computed from Gram matrices of the features (centred on their joint mean to limit cancellation), one cache-sized
+    (Na, Nb) slot at a time. Where either vector vanishes the product of norms is floored at 1e-12, so the angle
+    tends to 90 degrees there instead of being undefined.
     """
     centre = torch.cat([features_a, features_b], dim=0).mean(dim=0)
     fa, fb = features_a - centre, features_b - centre
-    slots = torch.where(mask_a, neighbors_a, neighbors_a[:, :1]).T               # (k, Na)
+    slots = torch.where(mask_a, neighbors_a, neighbors_a[:, :1]).T.contiguous()   # (k, Na)
     cross = fa @ fb.T                                                             # <f_ai, f_bj>
     sq_b = fb.square().sum(dim=1)
-    sq_to_i = (fa.square().sum(dim=1)[:, None] - 2.0 * cross + sq_b[None, :]).clamp_min(0)  # |f_ai - f_bj|^2
-    def rows(matrix: torch.Tensor) -> torch.Tensor:
-        """``matrix[slots]`` (k, Na, ...) through index_select (much faster than advanced indexing on CPU)."""
-        return torch.index_select(matrix, 0, slots.reshape(-1)).view(*slots.shape, *matrix.shape[1:])
-
-    inner_ix = (fa[None, :, :] * rows(fa)).sum(dim=-1)                              # (k, Na): <f_ai, f_x>
-    dot = inner_ix[:, :, None] - cross[None] - rows(cross) + sq_b[None, None, :]
-    norms = (sq_to_i[None] * rows(sq_to_i)).sqrt()
-    cos = torch.where(norms > _TINY, dot / norms.clamp_min(_TINY), torch.ones_like(dot))
-    return torch.arccos(cos.clamp(-1.0, 1.0))
+    norm_to_i = (fa.square().sum(dim=1)[:, None] - 2.0 * cross + sq_b[None, :]).clamp_min(0).sqrt()
+    angles = cross.new_empty((slots.shape[0], *cross.shape))
+    for slot, x in enumerate(slots):
+        # <f_ai - f_bj, f_x - f_bj> = <f_ai, f_x> - <f_ai, f_bj> - <f_x, f_bj> + |f_bj|^2
+        cos = torch.index_select(cross, 0, x).add_(cross).neg_().add_(sq_b[None, :])
+        cos.add_((fa * fa[x]).sum(dim=1)[:, None])
+        cos.div_(torch.index_select(norm_to_i, 0, x).mul_(norm_to_i).clamp_min_(_TINY)).clamp_(-1.0, 1.0)
+        torch.arccos(cos, out=angles[slot])
+    return angles
 
 
 def compute_cross_geometry(points_p: torch.Tensor, points_q: torch.Tensor, alpha: torch.Tensor,

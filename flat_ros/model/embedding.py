@@ -46,10 +46,11 @@ class SinusoidLookup(nn.Module):
         super().__init__()
         if table_size < 2:
             raise ValueError(f"embedding_table_size must be >= 2, got {table_size}")
+        if sinusoid_dim < 2 or sinusoid_dim % 2:
+            raise ValueError(f"sinusoidal embedding width must be an even number >= 2, got {sinusoid_dim}")
         self.sinusoid_dim = int(sinusoid_dim)
         self.table_size = int(table_size)
         self.linear = nn.Linear(self.sinusoid_dim, int(out_dim))
-        sinusoidal_embedding(torch.zeros(1), self.sinusoid_dim)  # validates the width at construction
 
     def direct(self, u: torch.Tensor) -> torch.Tensor:
         """The exact function ``Linear(sinusoid(u))`` (materialises ``u.shape + (sinusoid_dim,)``: reference only)."""
@@ -57,8 +58,6 @@ class SinusoidLookup(nn.Module):
 
     def _table(self, u: torch.Tensor) -> tuple[torch.Tensor, float, float]:
         """Table rows packed with their forward differences, the grid origin and step covering the values of u."""
-        if u.numel() == 0:
-            raise ValueError("cannot embed an empty tensor")
         with torch.no_grad():
             lo, hi = float(u.min()), float(u.max())
         if not (math.isfinite(lo) and math.isfinite(hi)):
@@ -69,36 +68,36 @@ class SinusoidLookup(nn.Module):
         slopes = torch.cat([rows[1:] - rows[:-1], torch.zeros_like(rows[:1])], dim=0)
         return torch.cat([rows, slopes], dim=1), lo, step
 
-    def _interpolate(self, packed: torch.Tensor, u: torch.Tensor, lo: float, step: float) -> torch.Tensor:
-        """Interpolated rows for the (any shape) values ``u``: ``row[a] + w * (row[a+1] - row[a])``."""
+    def _positions(self, u: torch.Tensor, lo: float, step: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """Left table node (int64) and interpolation weight (differentiable in ``u``) of every value of ``u``."""
         pos = (u - lo) / step
         index = pos.detach().floor().clamp_(0, self.table_size - 2).long()
-        weight = (pos - index.to(pos.dtype)).unsqueeze(-1)
-        gathered = torch.index_select(packed, 0, index.reshape(-1)).view(*index.shape, packed.shape[1])
-        width = packed.shape[1] // 2
-        return torch.addcmul(gathered[..., :width], gathered[..., width:], weight)
+        return index, pos - index.to(pos.dtype)
 
     def forward(self, u: torch.Tensor) -> torch.Tensor:
         """``Linear(sinusoid(u))`` for every value of ``u``: shape ``u.shape + (out_dim,)``."""
-        packed, lo, step = self._table(u)
-        return self._interpolate(packed, u, lo, step)
+        return self.max_over(u.unsqueeze(0))
 
     def max_over(self, u: torch.Tensor) -> torch.Tensor:
         """``max_k Linear(sinusoid(u[k]))`` per output channel, k the LEADING dim: shape ``u.shape[1:] + (out,)``.
 
         Slot-major input keeps every slot contiguous. The maximum is a running maximum over the k slices of each
-        chunk of entries; nothing of size ``k x entries x out_dim`` is allocated.
+        chunk of entries, ``row[a] + w * (row[a+1] - row[a])`` per slice; nothing of size ``k x entries x out_dim``
+        is allocated.
         """
-        if u.dim() < 2 or u.shape[0] == 0:
-            raise ValueError(f"max_over needs a leading non-empty k dimension, got shape {tuple(u.shape)}")
+        if u.dim() < 2 or u.shape[0] == 0 or u[0].numel() == 0:
+            raise ValueError(f"max_over needs a leading non-empty k dimension and entries, got {tuple(u.shape)}")
+        u = u.to(self.linear.weight.dtype)
         packed, lo, step = self._table(u)
-        flat = u.reshape(u.shape[0], -1)
-        chunks = []
-        for start in range(0, flat.shape[1], _CHUNK_ROWS):
-            block = flat[:, start:start + _CHUNK_ROWS]
-            best = self._interpolate(packed, block[0], lo, step)
-            for slot in range(1, block.shape[0]):
-                best = torch.maximum(best, self._interpolate(packed, block[slot], lo, step))
-            chunks.append(best)
-        out = torch.cat(chunks, dim=0) if len(chunks) > 1 else chunks[0]
-        return out.reshape(*u.shape[1:], out.shape[-1])
+        index, weight = self._positions(u.reshape(u.shape[0], -1), lo, step)
+        width = packed.shape[1] // 2
+        out = packed.new_empty((index.shape[1], width))
+        for start in range(0, index.shape[1], _CHUNK_ROWS):
+            stop = start + _CHUNK_ROWS
+            best = None
+            for slot in range(index.shape[0]):
+                rows = torch.index_select(packed, 0, index[slot, start:stop])
+                value = torch.addcmul(rows[:, :width], rows[:, width:], weight[slot, start:stop, None])
+                best = value if best is None else torch.maximum(best, value)
+            out[start:stop] = best
+        return out.reshape(*u.shape[1:], width)

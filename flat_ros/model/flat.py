@@ -86,6 +86,9 @@ class FLAT(nn.Module):
         self.local_attention = LocalGeometricSelfAttention(fine_dim, int(cfg["transformer"]["num_heads"]),
                                                            float(cfg["patches"]["local_attention_tau"]))
         self.fine_matcher = FineMatcher(cfg["fine_matching"])
+        # The paper's losses (L_C + L_F) never look at the fine optimal-transport assignment, so its dustbin would
+        # receive no gradient: it stays at the configured ``fine_matching.dustbin_init``.
+        self.fine_matcher.sinkhorn.dustbin.requires_grad_(False)
 
     def _encode(self, pyramid: Pyramid) -> list[torch.Tensor]:
         ones = pyramid.points[0].new_ones((pyramid.points[0].shape[0], int(self.cfg["backbone"]["input_dim"])))

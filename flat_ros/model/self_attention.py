@@ -99,7 +99,7 @@ class GeometricAttentionBlock(nn.Module):
                 raise ValueError(f"embedding of shape {tuple(embedding.shape)} does not match {n} x {m} points")
             proj = self.embedding_proj.weight.view(self.num_heads, self.head_dim, -1)
             q_geo = torch.einsum("nhd,hde->nhe", q, proj)                           # q W_P^T per head
-            scores = scores + torch.bmm(q_geo, embedding.transpose(1, 2)).permute(1, 0, 2)
+            scores = scores + torch.einsum("nhe,nme->hnm", q_geo, embedding)
         weights = torch.softmax(scores / math.sqrt(self.head_dim), dim=-1)
         attended = torch.einsum("hnm,mhd->nhd", weights, v).reshape(n, -1)
         x = self.norm(x + self.output(attended))

@@ -37,8 +37,9 @@ def ransac_correspondences(source: np.ndarray | torch.Tensor, target: np.ndarray
     """T_target_source (4, 4) float64 and the inlier mask (n,) from correspondences source[i] -> target[i].
 
     Config: ``estimation.ransac_distance``, ``estimation.ransac_max_iterations``, ``estimation.ransac_confidence``.
-    ``seed`` seeds open3d's random generator (open3d samples in parallel threads, so runs agree in outcome
-    rather than bit for bit).
+    ``seed`` seeds open3d's random generator. open3d draws its samples in parallel threads, so the winning sample
+    may differ between runs; the least-squares refit on the inliers makes the returned estimate repeatable in
+    practice (same inlier set, same transform).
     """
     src = _as_correspondence_points(source, "source")
     tgt = _as_correspondence_points(target, "target")

@@ -452,7 +452,7 @@ class RegistrationNode(Node):
             new = dropped.get(reason, 0) - self._logged_drops[reason]
             if new > 0:
                 self._logged_drops[reason] += new
-                self.events.report(reason, f"{new} input(s) dropped: {reason.replace('_', ' ')} "
+                self.events.report(reason, f"inputs dropped: {reason.replace('_', ' ')} "
                                            f"(queue_size={self._values['queue_size']}, "
                                            f"sync_tolerance={self._values['sync_tolerance']} s)", count=new)
 

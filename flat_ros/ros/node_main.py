@@ -4,13 +4,17 @@ Usage: ``flat_registration_node --ros-args --params-file config/flat_node.yaml -
 """
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation
 
 from flat_ros.ros.node import RegistrationNode
 
+RCLError = rclpy_implementation.RCLError
 #: Input callbacks, inference, control (services, timer, parameters) and one spare for middleware events.
 EXECUTOR_THREADS = 4
 
@@ -18,9 +22,12 @@ EXECUTOR_THREADS = 4
 def main(argv: list[str] | None = None) -> int:
     """Run the node; exit 0 on a clean shutdown (SIGINT included), 2 when the parameters or registrar are invalid.
 
-    rclpy's signal handler shuts the context down and then raises KeyboardInterrupt wherever the main thread is,
-    so the whole life of the node, construction included, sits inside the handler.
+    rclpy's SIGINT handler shuts the context down, which ends the spin, and then chains to Python's handler. That
+    one is replaced by a flag before rclpy installs its own, so that no KeyboardInterrupt can land in the middle of
+    the cleanup (or after it, turning a clean exit into death by signal).
     """
+    interrupted = threading.Event()
+    signal.signal(signal.SIGINT, lambda signum, frame: interrupted.set())
     rclpy.init(args=sys.argv if argv is None else argv)
     node: RegistrationNode | None = None
     executor: MultiThreadedExecutor | None = None
@@ -32,16 +39,25 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         executor = MultiThreadedExecutor(num_threads=EXECUTOR_THREADS)
         executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
+        if not interrupted.is_set():
+            executor.spin()
+    except ExternalShutdownException:
         pass
     finally:
         if executor is not None:
             executor.shutdown()
         if node is not None:
             node.destroy_node()
-        rclpy.try_shutdown()
+        _shutdown()
     return 0
+
+
+def _shutdown() -> None:
+    """Shut rclpy down unless the SIGINT handler (another thread) already did or is doing it."""
+    try:
+        rclpy.try_shutdown()
+    except RCLError:  # "rcl_shutdown already called": the signal handler won the race
+        pass
 
 
 if __name__ == "__main__":

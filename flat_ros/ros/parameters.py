@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 
 from flat_ros.pairing import MODES, KeyframePolicy
 from flat_ros.quality import QualityThresholds
@@ -138,7 +139,6 @@ SPEC_BY_NAME = {spec.name: spec for spec in SPECS}
 
 def declare(node: Any) -> dict[str, Value]:
     """Declare every parameter on ``node``; return the values, or raise ValueError naming the bad ones."""
-    from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
     values: dict[str, Value] = {}
     for spec in SPECS:
         try:
