@@ -6,8 +6,8 @@ when it is published. The probe records every ~/pose; the figures come from the 
 
 - processed and dropped-by-reason counts (from /diagnostics; the pipeline must balance),
 - latency from the source stamp to the pose's arrival (median, p95),
-- the node's resident memory after a warm-up and after the last pair (growth in percent; the probe keeps only the
-  poses, so that what it records does not count as the node's growth),
+- the process's resident memory after a warm-up, every 100 pairs and after the last pair (growth in percent; the
+  probe in the same process keeps only the poses, so that what it records barely counts),
 - accuracy of the poses against the ground truth,
 - the ratio of the node's median latency to the bare registrar's median time on the same pairs, measured in the
   same process (the node's overhead: conversion, pairing, queueing, publishing, DDS).
@@ -35,8 +35,10 @@ from flat_ros.geometry.transforms import rotation_error_deg, translation_error  
 from flat_ros.io.pointcloud2 import create_xyz_cloud  # noqa: E402
 from flat_ros.registration.factory import build_registrar  # noqa: E402
 from flat_ros.ros.messages import matrix_from_pose, to_ns, to_time  # noqa: E402
+from flat_ros.ros.node import resident_memory_mb  # noqa: E402
 
 WARMUP_PAIRS = 20
+RSS_EVERY = 100
 VARIANTS = 8
 
 
@@ -69,13 +71,6 @@ def bare_registrar_seconds(pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray]
     return statistics.median(times)
 
 
-def rss_mb(harness: NodeHarness) -> float:
-    """The node's resident memory as its /diagnostics report it, waiting for a report newer than now."""
-    count = len(harness.messages("diagnostics"))
-    assert wait_for(lambda: len(harness.messages("diagnostics")) > count + 1, 10.0), "no /diagnostics"
-    return float(harness.diagnostics("resources")["rss_mb"])
-
-
 def run(args: argparse.Namespace) -> int:
     import rclpy
 
@@ -90,11 +85,11 @@ def run(args: argparse.Namespace) -> int:
         messages = [(create_xyz_cloud(s, "lidar"), create_xyz_cloud(t, "map"), truth) for s, t, truth in pairs]
         truths: dict[int, np.ndarray] = {}
         period = 1.0 / args.rate
-        rss_start = None
+        rss: dict[int, float] = {}
         start = time.perf_counter()
         for k in range(args.pairs):
-            if k == WARMUP_PAIRS:
-                rss_start = rss_mb(harness)
+            if k == WARMUP_PAIRS or (k and k % RSS_EVERY == 0):
+                rss[k] = resident_memory_mb()
             source, target, truth = messages[k % len(messages)]
             stamp_ns = time.time_ns()
             source.header.stamp = target.header.stamp = to_time(stamp_ns)
@@ -107,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
         publish_s = time.perf_counter() - start
         wait_for(lambda: sum(harness.node.engine.accounting().pending.values()) == 0, 60.0)
         time.sleep(1.0)
-        rss_end = rss_mb(harness)
+        rss[args.pairs] = resident_memory_mb()
         values = harness.diagnostics("pipeline")
     finally:
         harness.close()
@@ -137,9 +132,10 @@ def run(args: argparse.Namespace) -> int:
               f"{statistics.median(rot_err):.2f} deg, {statistics.median(trans_err) * 100:.1f} cm")
     print(f"  bare registrar (same process, same pairs): median {baseline * 1e3:.1f} ms; "
           f"node latency / registrar time = {median_latency / baseline:.2f}")
-    if rss_start is not None:
-        print(f"  node resident memory: {rss_start:.1f} MiB after {WARMUP_PAIRS} pairs, {rss_end:.1f} MiB after "
-              f"{args.pairs} pairs ({(rss_end / rss_start - 1) * 100:+.1f} %)")
+    first = rss[WARMUP_PAIRS]
+    print(f"  resident memory (node and probe, one process): {first:.1f} MiB after {WARMUP_PAIRS} pairs, "
+          f"{rss[args.pairs]:.1f} MiB after {args.pairs} pairs ({(rss[args.pairs] / first - 1) * 100:+.1f} %); "
+          "by pairs: " + ", ".join(f"{k}: {v:.1f}" for k, v in sorted(rss.items())))
     return 0 if values.get("balanced") == "True" else 1
 
 

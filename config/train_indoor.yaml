@@ -8,17 +8,17 @@ data:
   train_seed_start: 0            # training pairs use seeds [start, start + steps); test sets use seeds >= 10^6
   overlap_range: [0.1, 0.9]
   val_seed_start: 500000
-  val_pairs: 16
+  val_pairs: 8
   data_dir: null
   num_workers: 1
   augment: true
 optim:
-  lr: 1.0e-4
+  lr: 5.0e-4                      # higher than GeoTransformer's 1e-4: the CPU budget allows few steps
   weight_decay: 1.0e-6
   lr_decay: 0.95                 # multiplied per epoch
   grad_clip: 10.0
-  epochs: 40
-  steps_per_epoch: 200
+  epochs: 60
+  steps_per_epoch: 100
   amp: true                      # mixed precision, used only on CUDA
 training:
   num_fine_pairs: 128            # ground-truth superpoint pairs (highest overlap) supervised by the fine loss

@@ -22,14 +22,27 @@ NODE_BASE = f"{NAMESPACE}/flat_registration_node"
 #: Bag stamps start here (seconds since the epoch), as recorded bags do; the simulator's start at 0.
 EPOCH_S = 1_700_000_000
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+#: How far two runs of FPFH + RANSAC on the same pair may land apart: open3d's parallel RANSAC draws its hypotheses
+#: in an order that depends on thread scheduling, so estimates agree to about its accuracy, not to the last bit.
+SAME_ROTATION_DEG = 1.0
+SAME_TRANSLATION_M = 0.5
 
 
-def _drive_bag(path, seed: int, scans: int, spacing: float, epoch_s: float = EPOCH_S):
+def assert_same_estimate(T_a, T_b) -> None:
+    """Two estimates of one pair agree within the registrar's run-to-run spread."""
+    from flat_ros.geometry.transforms import rotation_error_deg, translation_error
+
+    T_a, T_b = np.asarray(T_a), np.asarray(T_b)
+    assert rotation_error_deg(T_a[:3, :3], T_b[:3, :3]) < SAME_ROTATION_DEG
+    assert translation_error(T_a[:3, 3], T_b[:3, 3]) < SAME_TRANSLATION_M
+
+
+def _drive_bag(path, seed: int, scans: int, spacing: float):
     from flat_ros.data.sensors import SpinningLidar
     from flat_ros.data.simulator import simulate_drive
 
     sim = simulate_drive(seed, scans, spacing, lidar=SpinningLidar(beams=16, azimuth_steps=512))
-    stamps = np.round((np.asarray(sim.stamps) + epoch_s) * 1e9).astype(np.int64)
+    stamps = np.round((np.asarray(sim.stamps) + EPOCH_S) * 1e9).astype(np.int64)
     write_sequence_bag(path, sim.scans, stamps, np.stack(sim.poses), BagLayout(), "sqlite3", "bag-play test")
     return sim, stamps
 
@@ -119,9 +132,8 @@ def test_bag_play_through_a_sequential_node_matches_bag_eval(short_drive, live_n
     for direct, through_node in zip(eval_pairs, play_pairs):
         assert (direct["target_index"], direct["source_index"]) == (through_node["target_index"],
                                                                     through_node["source_index"])
-        np.testing.assert_allclose(through_node["T_est"], direct["T_est"], atol=1e-4)
-        assert through_node["inliers"] == direct["inliers"] and through_node["correct"] == direct["correct"]
-        assert through_node["rte_m"] == pytest.approx(direct["rte_m"], abs=1e-4)
+        assert_same_estimate(through_node["T_est"], direct["T_est"])
+        assert through_node["correct"] == direct["correct"]
     for name in ("trajectory.png", "error_histograms.png", "error_vs_distance.png"):
         assert (tmp_path / "play" / name).read_bytes()[:8] == PNG_MAGIC
 
@@ -172,13 +184,39 @@ def test_loop_check_through_a_pair_mode_node(loop_drive, live_node, ros_context,
     assert sum(d["true_positive"] for d in through_node) >= 2      # the node closes most revisits
     for node_decision, direct_decision in zip(through_node, direct):
         if node_decision["accepted"] and direct_decision["accepted"]:
-            np.testing.assert_allclose(node_decision["T_target_source"], direct_decision["T_target_source"],
-                                       atol=1e-4)
+            assert_same_estimate(node_decision["T_target_source"], direct_decision["T_target_source"])
         if not node_decision["accepted"]:
             assert node_decision["reason"].startswith("rejected by the node")
     summary = json.loads((tmp_path / "play" / "loop_summary.json").read_text())
     assert summary["at_thresholds"]["true_loops"] == sum(d["true_loop"] for d in direct)
     assert (tmp_path / "play" / "pr_curve.png").read_bytes()[:8] == PNG_MAGIC
+
+
+def test_two_topic_bag_through_a_pair_mode_node(short_drive, live_node, ros_context, tmp_path):
+    """Each source scan with the previous scan on a second topic 10 ms earlier: paired by nearest stamp."""
+    from flat_ros.bags.writer import BagWriter
+
+    _, sim, stamps = short_drive
+    bag = tmp_path / "two_topics"
+    with BagWriter(bag) as writer:
+        for k in range(1, 4):
+            target_stamp = int(stamps[k]) - 10_000_000
+            writer.write_cloud("/target", target_stamp, "lidar", sim.scans[k - 1])
+            writer.write_pose("/ground_truth", target_stamp, "world", sim.poses[k - 1])
+            writer.write_cloud("/points", int(stamps[k]), "lidar", sim.scans[k])
+            writer.write_pose("/ground_truth", int(stamps[k]), "world", sim.poses[k])
+    live_node(mode="pair")
+    topics = ["--topic", "/points", "--target-topic", "/target"]
+    assert _play(bag, tmp_path / "play", ros_context, *topics) == 0
+    assert main(["bag-eval", str(bag), *topics, "--gt-topic", "/ground_truth", "--method", "fpfh_ransac",
+                 "--preset", "outdoor", "--out", str(tmp_path / "eval"), "--no-progress"]) == 0
+    play_pairs = json.loads((tmp_path / "play" / "pairs.json").read_text())
+    eval_pairs = json.loads((tmp_path / "eval" / "pairs.json").read_text())
+    assert len(play_pairs) == len(eval_pairs) == 3
+    for through_node, direct in zip(play_pairs, eval_pairs):
+        assert through_node["time_gap_s"] == pytest.approx(0.01)
+        assert_same_estimate(through_node["T_est"], direct["T_est"])
+    assert all(record["correct"] for record in play_pairs)
 
 
 def test_refusals_say_what_to_change(short_drive, live_node, ros_context, tmp_path, capsys):
@@ -193,14 +231,15 @@ def test_refusals_say_what_to_change(short_drive, live_node, ros_context, tmp_pa
 
 
 def test_sequential_node_needs_chained_pairs_and_nonzero_stamps(short_drive, live_node, ros_context, tmp_path,
-                                                               capsys):
-    bag, _, _ = short_drive
+                                                                capsys):
+    bag, sim, _ = short_drive
     live_node(**SEQUENTIAL)
     assert _play(bag, tmp_path / "loops", ros_context, "--policy", "loops", "--loop-radius", "50",
-                 "--loop-min-gap", "0.1") == 2
+                 "--loop-min-gap", "0.3") == 2
     assert "use --policy consecutive" in capsys.readouterr().err
-    zero = tmp_path / "zero_bag"
-    _drive_bag(zero, 5, 3, 2.0, epoch_s=0.0)
+    zero = tmp_path / "zero_bag"           # stamped from 0, as the simulator stamps
+    write_sequence_bag(zero, sim.scans[:3], np.round(np.asarray(sim.stamps[:3]) * 1e9).astype(np.int64),
+                       np.stack(sim.poses[:3]), BagLayout(), "sqlite3", "stamped from zero")
     assert _play(zero, tmp_path / "zero", ros_context) == 2
     assert "--stamp-offset" in capsys.readouterr().err
     assert _play(zero, tmp_path / "offset", ros_context, "--stamp-offset", "100") == 0

@@ -101,10 +101,14 @@ def test_run_node_starts_the_node_and_sigint_stops_it_cleanly() -> None:
             except queue.Empty:
                 pass
         process.send_signal(signal.SIGINT)
-        assert process.wait(timeout=30) == 0
+        returncode = process.wait(timeout=30)
     finally:
         if process.poll() is None:
             os.killpg(process.pid, signal.SIGKILL)
+    time.sleep(0.2)
+    while not lines.empty():
+        seen.append(lines.get())
     text = "".join(seen)
+    assert returncode == 0, text
     assert "subscribing /velodyne_points requesting QoS reliability=best_effort" in text
     assert "[robot.flat_registration_node]" in text and "use_sim_time=True" in text

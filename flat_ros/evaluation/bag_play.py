@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import queue
 import threading
 import time
 from dataclasses import asdict, dataclass
@@ -203,6 +204,50 @@ def result_from_reply(reply: NodeReply, method: str, source: CloudFrame, target:
                               warnings=warnings, **points)
 
 
+class Recorder:
+    """Writes messages into a new bag from a thread of its own: sqlite3 connections must stay in the thread that
+    opened them, and the DDS callbacks that receive the messages must not wait on the disk."""
+
+    def __init__(self, path: Path, storage: str, typestore: Any, custom_data: dict[str, str]) -> None:
+        self._queue: queue.Queue[tuple[str, str, int, Any] | None] = queue.Queue()
+        self._opened = threading.Event()
+        self._error: Exception | None = None
+        self._thread = threading.Thread(target=self._run, args=(path, storage, typestore, custom_data),
+                                        name="bag-play-recorder", daemon=True)
+        self._thread.start()
+        self._opened.wait()
+        if self._error is not None:
+            raise self._error
+
+    def _run(self, path: Path, storage: str, typestore: Any, custom_data: dict[str, str]) -> None:
+        try:
+            bag = BagWriter(path, storage, typestore)
+        except Exception as error:  # handed to the constructor's thread, which raises it
+            self._error = error
+            self._opened.set()
+            return
+        self._opened.set()
+        try:
+            with bag:
+                for key, value in custom_data.items():
+                    bag.set_custom_data(key, value)
+                while (item := self._queue.get()) is not None:
+                    bag.write(*item)
+        except Exception as error:  # reported by close(), in the caller's thread
+            self._error = error
+
+    def write(self, topic: str, msgtype: str, stamp_ns: int, message: Any) -> None:
+        """Queue one message for the bag."""
+        self._queue.put((topic, msgtype, stamp_ns, message))
+
+    def close(self) -> None:
+        """Write what is queued and finish the bag; raise RuntimeError when a write failed (the bag is dropped)."""
+        self._queue.put(None)
+        self._thread.join()
+        if self._error is not None:
+            raise RuntimeError(f"recording the node's outputs failed: {self._error}") from self._error
+
+
 def _message_class(msgtype: str) -> type:
     """The rclpy class of a ROS type name such as 'sensor_msgs/msg/PointCloud2'."""
     package, kind, name = msgtype.split("/")
@@ -212,26 +257,22 @@ def _message_class(msgtype: str) -> type:
 class NodeLink:
     """Our side of the DDS conversation with one node: input and /clock publishers, output recorders.
 
-    Opens its own rclpy context on ``domain_id`` (None: ROS_DOMAIN_ID) unless ``context`` is given, and spins a
-    private node on a background thread. Use as a context manager.
+    Opens an rclpy context of its own on ``domain_id`` (None: $ROS_DOMAIN_ID) and spins a private node on a
+    background thread. Use as a context manager.
     """
 
-    def __init__(self, address: NodeAddress, *, context: Any | None = None, domain_id: int | None = None,
-                 publish_clock: bool = True) -> None:
+    def __init__(self, address: NodeAddress, *, domain_id: int | None = None, publish_clock: bool = True) -> None:
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import QoSProfile, ReliabilityPolicy
 
         self.address = address
-        self._owns_context = context is None
-        if context is None:
-            context = rclpy.Context()
-            rclpy.init(context=context, domain_id=domain_id)
-        self.context = context
+        self.context = context = rclpy.Context()
+        rclpy.init(context=context, domain_id=domain_id)
         self._typestore = default_typestore()
         self._lock = threading.Condition()
         self._inbox: dict[tuple[str, int], Any] = {}
-        self._recorder: BagWriter | None = None
+        self._recorder: Recorder | None = None
         self.pipeline: dict[str, str] = {}
         self.node = rclpy.create_node(f"bag_play_{address.name}", namespace=address.namespace or "/",
                                       context=context)
@@ -331,8 +372,7 @@ class NodeLink:
     # ---- traffic --------------------------------------------------------------------------------------------
     def start_recording(self, path: Path, storage: str) -> None:
         """Record every output of the node (and /diagnostics) into a new bag at ``path``, at the header stamps."""
-        self._recorder = BagWriter(path, storage, self._typestore)
-        self._recorder.set_custom_data("flat_ros.bag_play.node", self.address.full_name)
+        self._recorder = Recorder(path, storage, self._typestore, {"flat_ros.bag_play.node": self.address.full_name})
 
     def send(self, role: str, frame: CloudFrame, stamp_ns: int) -> None:
         """Tick /clock to ``stamp_ns`` (when enabled) and publish ``frame``'s points on the node's ``role`` input."""
@@ -390,14 +430,13 @@ class NodeLink:
         return not accepted or ("pose", stamp_ns) in self._inbox
 
     def close(self) -> None:
-        """Stop spinning, destroy our node, finish the recording (and shut our context down if we opened it)."""
+        """Stop spinning, destroy our node, shut our context down and finish the recording."""
         self._executor.shutdown(timeout_sec=5.0)
         self._thread.join(timeout=5.0)
         self.node.destroy_node()
+        self.context.try_shutdown()
         if self._recorder is not None:
             self._recorder.close()
-        if self._owns_context:
-            self.context.try_shutdown()
 
 
 class NodeRegistrar:

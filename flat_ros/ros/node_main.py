@@ -43,6 +43,9 @@ def main(argv: list[str] | None = None) -> int:
             executor.spin()
     except ExternalShutdownException:
         pass
+    except RCLError:
+        if not interrupted.is_set() and rclpy.ok():  # rcl failed by itself, not because SIGINT shut it down
+            raise
     finally:
         if executor is not None:
             executor.shutdown()

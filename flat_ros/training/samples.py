@@ -22,6 +22,8 @@ from flat_ros.geometry.pyramid import build_pyramid
 RawPair = dict[str, Any]
 #: Simulator streams never collide with the seeds of the synthetic test sets (>= 10^6, see BENCHMARKS.md).
 TEST_SEED_START = 1_000_000
+#: Data sources read from a directory (``data.data_dir``).
+FILE_SOURCES = ("pairs", "3dmatch", "kitti")
 
 
 class PreparedPairs(Dataset):
@@ -86,15 +88,17 @@ def build_pair_dataset(cfg: dict[str, Any], train_cfg: dict[str, Any], split: st
         raw = _simulator(kind, start, tuple(data["overlap_range"]))
         length = steps * 64 if train else int(data["val_pairs"])
     else:
+        if source not in FILE_SOURCES:
+            raise ValueError(f"unknown data source '{source}' (simulator, pairs, 3dmatch, kitti)")
+        if not data.get("data_dir"):
+            raise ValueError(f"data.source '{source}' reads files: set data.data_dir in the training config")
         root = Path(data["data_dir"])
         if source == "pairs":
             dataset: Dataset = PairsDirDataset(root / split)
         elif source == "3dmatch":
             dataset = ThreeDMatchDataset(root, split, data["metadata"][split], trusted=bool(data.get("trusted")))
-        elif source == "kitti":
-            dataset = KittiOdometryDataset(root, split)
         else:
-            raise ValueError(f"unknown data source '{source}' (simulator, pairs, 3dmatch, kitti)")
+            dataset = KittiOdometryDataset(root, split)
         raw = _from_dataset(dataset)
         length = steps * 64 if train else min(len(dataset), int(data["val_pairs"]))
     return PreparedPairs(raw, length, cfg, kind, augment=train and bool(data.get("augment", True)),

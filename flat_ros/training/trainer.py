@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import pickle
 import platform
 import time
 from pathlib import Path
@@ -32,6 +33,8 @@ from flat_ros.training.validation import validate
 STATE_FILE = "last_state.pt"
 LAST_WEIGHTS = "last.safetensors"
 BEST_WEIGHTS = "best.safetensors"
+#: Files a run leaves in its output directory besides the state; finding them without the state stops a resume.
+RUN_FILES = (LAST_WEIGHTS, BEST_WEIGHTS, "train_metrics.csv", "val_metrics.csv")
 
 
 class Trainer:
@@ -40,7 +43,7 @@ class Trainer:
     def __init__(self, train_cfg: dict[str, Any], device: str = "auto", output_dir: str | None = None,
                  resume: bool = False, max_steps: int | None = None, quiet: bool = False) -> None:
         self.train_cfg = train_cfg
-        self.cfg = load_config(train_cfg["preset"])
+        self.cfg = load_config(train_cfg["preset"], train_cfg.get("overrides"))  # optional preset overrides
         self.ctx: DistContext = init_distributed(select_device(device))
         self.device = self.ctx.device
         self.output_dir = Path(output_dir or train_cfg["output_dir"])
@@ -66,8 +69,8 @@ class Trainer:
         self.step = 0
         self.best_recall = -1.0
         self.wall_seconds = 0.0
-        if resume and (self.output_dir / STATE_FILE).is_file():
-            self._load_state(self.output_dir / STATE_FILE)
+        if resume:
+            self._resume(self.output_dir / STATE_FILE)
         self.train_data = build_pair_dataset(self.cfg, train_cfg, split="train")
         self.val_data = build_pair_dataset(self.cfg, train_cfg, split="val")
         self._writer = self._tensorboard()
@@ -79,9 +82,35 @@ class Trainer:
                 "best_recall": self.best_recall, "wall_seconds": self.wall_seconds,
                 "torch_rng": torch.get_rng_state()}
 
+    def _resume(self, path: Path) -> None:
+        """Continue from ``path``. A directory without any run output starts a new run (so a restart loop may
+        always pass --resume); one holding a run's outputs but no state is an error, because starting over there
+        would silently mix two runs in one set of logs and weights."""
+        if path.is_file():
+            self._load_state(path)
+            return
+        leftovers = [name for name in RUN_FILES if (self.output_dir / name).exists()]
+        if leftovers:
+            raise FileNotFoundError(f"cannot resume: {path} does not exist but {self.output_dir} holds a run's "
+                                    f"outputs ({', '.join(leftovers)}); use a new output directory, or delete "
+                                    f"those files to start over")
+
     def _load_state(self, path: Path) -> None:
-        state = torch.load(path, map_location=self.device, weights_only=True)
-        self.objective.load_state_dict(state["model"])
+        try:
+            state = torch.load(path, map_location=self.device, weights_only=True)
+        except (RuntimeError, pickle.UnpicklingError, EOFError, OSError) as error:
+            raise ValueError(f"cannot resume: {path} is not a readable training state (truncated, corrupt, or "
+                             f"holding objects other than tensors and plain values): {error}") from error
+        expected = list(self._state())
+        missing = [key for key in expected if key not in state] if isinstance(state, dict) else expected
+        if missing:
+            raise ValueError(f"cannot resume: {path} is not a training state written by this trainer "
+                             f"(missing {missing})")
+        try:
+            self.objective.load_state_dict(state["model"])
+        except RuntimeError as error:
+            raise ValueError(f"cannot resume: {path} was written for a different model configuration: "
+                             f"{error}") from error
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.scaler.load_state_dict(state["scaler"])
@@ -194,6 +223,7 @@ class Trainer:
                 self.scheduler.step()
                 if self.ctx.is_main:
                     last_val = self.run_validation()
+                if not self.quiet:
                     bar.write(f"step {self.step}: validation {json.dumps({k: round(v, 4) for k, v in last_val.items()})}")
             if self.step % every == 0 or self.step == self.total_steps:
                 self.save_checkpoint()
@@ -201,6 +231,8 @@ class Trainer:
         if self.ctx.is_main and self.total_steps % self.steps_per_epoch != 0:
             last_val = self.run_validation()
         self.save_checkpoint()
+        if self._writer is not None:
+            self._writer.close()
         shutdown_distributed()
         return {"steps": self.step, "wall_seconds": self.wall_seconds, "validation": last_val,
                 "output_dir": str(self.output_dir),

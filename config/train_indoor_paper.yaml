@@ -1,0 +1,35 @@
+# Training recipe for the paper-sized indoor network (preset indoor_paper) on a GPU:
+#   flat-ros train --config config/train_indoor_paper.yaml            (one GPU)
+#   torchrun --nproc_per_node 4 -m flat_ros.cli train --config config/train_indoor_paper.yaml   (four GPUs)
+# GeoTransformer's 3DMatch schedule (what FLAT trains with): Adam, lr 1e-4, weight decay 1e-6, lr x0.95 per epoch,
+# 40 epochs, one pair per step, no gradient clipping. GeoTransformer's epoch is the 20642 training pairs of
+# 3DMatch; on simulator data an epoch is steps_per_epoch fresh pairs. To train on 3DMatch itself set
+# data.source: 3dmatch, data_dir, metadata and steps_per_epoch: 20642.
+# Each rank draws its own pairs, so N ranks see N pairs per step at the same learning rate (GeoTransformer
+# multiplies the learning rate by N under DDP; do so in optim.lr if you want its behaviour).
+preset: indoor_paper
+output_dir: runs/indoor_paper
+seed: 7
+data:
+  source: simulator              # simulator | pairs (a pairs-format directory, see data_dir) | 3dmatch | kitti
+  kind: indoor
+  train_seed_start: 0            # training pairs use seeds [start, start + steps * ranks); tests use >= 10^6
+  overlap_range: [0.1, 0.9]
+  val_seed_start: 900000         # above the training seeds of up to 8 ranks (100000 steps * 8)
+  val_pairs: 100
+  data_dir: null
+  num_workers: 6                 # simulator and neighbour pyramids run in these worker processes
+  augment: true
+optim:
+  lr: 1.0e-4
+  weight_decay: 1.0e-6
+  lr_decay: 0.95                 # multiplied per epoch
+  grad_clip: 0.0                 # GeoTransformer does not clip
+  epochs: 40
+  steps_per_epoch: 2500
+  amp: true                      # mixed precision, used only on CUDA
+training:
+  num_fine_pairs: 128            # GeoTransformer's num_targets
+  min_pair_overlap: 0.1          # GeoTransformer's positive_overlap
+  checkpoint_every: 500          # steps
+  log_every: 50
