@@ -6,13 +6,14 @@ when it is published. The probe records every ~/pose; the figures come from the 
 
 - processed and dropped-by-reason counts (from /diagnostics; the pipeline must balance),
 - latency from the source stamp to the pose's arrival (median, p95),
-- the process's resident memory after a warm-up, every 100 pairs and after the last pair (growth in percent; the
-  probe in the same process keeps only the poses, so that what it records barely counts),
+- the process's resident memory, and its anonymous part (heap: what a leak grows; the rest is library code the
+  kernel may evict under memory pressure), after a warm-up, every 100 pairs and after the last pair (growth in
+  percent; the probe in the same process keeps only the poses, so what it records barely counts),
 - accuracy of the poses against the ground truth,
 - the ratio of the node's median latency to the bare registrar's median time on the same pairs, measured in the
   same process (the node's overhead: conversion, pairing, queueing, publishing, DDS).
 
-Run: ``.venv/bin/python benchmarks/bench_node.py [--pairs 500] [--rate 4] [--points 4000] [--voxel 0.25]``
+Run: ``.venv/bin/python benchmarks/bench_node.py [--pairs 500] [--rate 2] [--points 4000] [--voxel 0.25]``
 """
 from __future__ import annotations
 
@@ -35,7 +36,7 @@ from flat_ros.geometry.transforms import rotation_error_deg, translation_error  
 from flat_ros.io.pointcloud2 import create_xyz_cloud  # noqa: E402
 from flat_ros.registration.factory import build_registrar  # noqa: E402
 from flat_ros.ros.messages import matrix_from_pose, to_ns, to_time  # noqa: E402
-from flat_ros.ros.node import resident_memory_mb  # noqa: E402
+from flat_ros.ros.node import process_memory_mb  # noqa: E402
 
 WARMUP_PAIRS = 20
 RSS_EVERY = 100
@@ -85,11 +86,11 @@ def run(args: argparse.Namespace) -> int:
         messages = [(create_xyz_cloud(s, "lidar"), create_xyz_cloud(t, "map"), truth) for s, t, truth in pairs]
         truths: dict[int, np.ndarray] = {}
         period = 1.0 / args.rate
-        rss: dict[int, float] = {}
+        memory: dict[int, tuple[float, float]] = {}
         start = time.perf_counter()
         for k in range(args.pairs):
             if k == WARMUP_PAIRS or (k and k % RSS_EVERY == 0):
-                rss[k] = resident_memory_mb()
+                memory[k] = process_memory_mb()
             source, target, truth = messages[k % len(messages)]
             stamp_ns = time.time_ns()
             source.header.stamp = target.header.stamp = to_time(stamp_ns)
@@ -102,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
         publish_s = time.perf_counter() - start
         wait_for(lambda: sum(harness.node.engine.accounting().pending.values()) == 0, 60.0)
         time.sleep(1.0)
-        rss[args.pairs] = resident_memory_mb()
+        memory[args.pairs] = process_memory_mb()
         values = harness.diagnostics("pipeline")
     finally:
         harness.close()
@@ -132,17 +133,18 @@ def run(args: argparse.Namespace) -> int:
               f"{statistics.median(rot_err):.2f} deg, {statistics.median(trans_err) * 100:.1f} cm")
     print(f"  bare registrar (same process, same pairs): median {baseline * 1e3:.1f} ms; "
           f"node latency / registrar time = {median_latency / baseline:.2f}")
-    first = rss[WARMUP_PAIRS]
-    print(f"  resident memory (node and probe, one process): {first:.1f} MiB after {WARMUP_PAIRS} pairs, "
-          f"{rss[args.pairs]:.1f} MiB after {args.pairs} pairs ({(rss[args.pairs] / first - 1) * 100:+.1f} %); "
-          "by pairs: " + ", ".join(f"{k}: {v:.1f}" for k, v in sorted(rss.items())))
+    for label, index in (("resident", 0), ("anonymous resident", 1)):
+        first, last = memory[WARMUP_PAIRS][index], memory[args.pairs][index]
+        print(f"  {label} memory (node and probe, one process): {first:.1f} MiB after {WARMUP_PAIRS} pairs, "
+              f"{last:.1f} MiB after {args.pairs} ({(last / first - 1) * 100:+.1f} %); by pairs: "
+              + ", ".join(f"{k}: {v[index]:.1f}" for k, v in sorted(memory.items())))
     return 0 if values.get("balanced") == "True" else 1
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--pairs", type=int, default=500, help="pairs to publish (default 500)")
-    parser.add_argument("--rate", type=float, default=4.0, help="pairs per second (default 4)")
+    parser.add_argument("--rate", type=float, default=2.0, help="pairs per second (default 2)")
     parser.add_argument("--points", type=int, default=4000, help="points per cloud (default 4000)")
     parser.add_argument("--voxel", type=float, default=0.25, help="fpfh_ransac voxel size in m (default 0.25)")
     parser.add_argument("--queue-size", type=int, default=5, help="node queue_size (default 5)")

@@ -244,3 +244,13 @@ def test_sequential_node_needs_chained_pairs_and_nonzero_stamps(short_drive, liv
     assert "--stamp-offset" in capsys.readouterr().err
     assert _play(zero, tmp_path / "offset", ros_context, "--stamp-offset", "100") == 0
     assert json.loads((tmp_path / "offset" / "summary.json").read_text())["pairs"] == 2
+
+
+def test_a_best_effort_input_is_reported(live_node, ros_context):
+    from flat_ros.evaluation.bag_play import NodeAddress, NodeLink
+
+    live_node(mode="pair", **{f"qos_overrides.{NODE_BASE}/source.subscription.reliability": "best_effort"})
+    with NodeLink(NodeAddress(NAMESPACE), domain_id=ros_context.get_domain_id()) as link:
+        settings = link.connect(10.0)
+        assert settings.mode == "pair" and settings.method == "fpfh_ransac" and settings.preset == "outdoor"
+        assert link.best_effort_inputs(settings.roles) == [f"{NODE_BASE}/source"]

@@ -45,13 +45,16 @@ def ddp_ranks(tmp_path_factory: pytest.TempPathFactory) -> list[dict]:
 
 
 @pytest.fixture(scope="module")
-def single_process() -> dict:
+def single_process(tmp_path_factory: pytest.TempPathFactory) -> dict:
     """The same trainer in one process: the mean loss over samples 0 and 1, backward, one optimiser step."""
-    saved = {name: os.environ.pop(name) for name in ("WORLD_SIZE", "RANK", "LOCAL_RANK") if name in os.environ}
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        trainer = Trainer(train_config(), device="cpu", output_dir=None, quiet=True)
+        with pytest.MonkeyPatch.context() as patch:
+            for name in ("WORLD_SIZE", "RANK", "LOCAL_RANK"):
+                patch.delenv(name, raising=False)
+            trainer = Trainer(train_config(), device="cpu", output_dir=str(tmp_path_factory.mktemp("single")),
+                              quiet=True)
         assert trainer.ctx.world_size == 1
         trainer.objective.train()
         trainer.optimizer.zero_grad(set_to_none=True)
@@ -67,7 +70,6 @@ def single_process() -> dict:
         params = {name: p.detach().clone() for name, p in trainer.objective.named_parameters()}
     finally:
         torch.set_num_threads(threads)
-        os.environ.update(saved)
     return {"losses": losses, "grads": grads, "first_only": first_only, "params": params}
 
 
@@ -94,7 +96,7 @@ def test_ddp_gradients_equal_single_process_mean(ddp_ranks: list[dict], single_p
 
 
 def test_ddp_replicas_stay_identical_and_match_single_process_step(ddp_ranks: list[dict],
-                                                                  single_process: dict) -> None:
+                                                                   single_process: dict) -> None:
     """After the optimiser step both ranks hold the same weights, equal to the single-process step's."""
     for name, param in ddp_ranks[0]["params"].items():
         assert torch.equal(param, ddp_ranks[1]["params"][name]), name

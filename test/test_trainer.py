@@ -11,7 +11,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 import pytest
@@ -28,6 +28,8 @@ from flat_ros.training.trainer import BEST_WEIGHTS, LAST_WEIGHTS, STATE_FILE, Tr
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "config" / "train_tiny.yaml"
+#: What the ``tiny_run`` fixture yields: the finished child process and its output directory.
+Run = tuple[subprocess.CompletedProcess, Path]
 VALIDATION_KEYS = {"inlier_ratio", "feature_matching_recall", "registration_recall", "median_rre", "median_rte"}
 
 
@@ -45,7 +47,7 @@ def _rows(path: Path) -> list[dict[str, float]]:
 
 
 @pytest.fixture(autouse=True)
-def _one_thread() -> None:
+def _one_thread() -> Iterator[None]:
     """One torch thread, as on a shared machine (and so that runs in this process are reproducible)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -54,8 +56,9 @@ def _one_thread() -> None:
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.CompletedProcess, Path]:
-    """``flat-ros train --config config/train_tiny.yaml --out DIR`` run as users run it (a child process)."""
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Run:
+    """``flat-ros train --config config/train_tiny.yaml --out DIR`` run as users run it (a child process); it must
+    exit 0 for the tests that read its outputs to mean anything."""
     out = tmp_path_factory.mktemp("tiny") / "run"
     script = Path(sys.executable).parent / "flat-ros"
     command = [str(script)] if script.is_file() else [sys.executable, "-m", "flat_ros.cli"]
@@ -63,12 +66,13 @@ def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.Compl
     env["OMP_NUM_THREADS"] = "1"
     done = subprocess.run([*command, "train", "--config", str(TINY), "--out", str(out), "--device", "cpu"],
                           env=env, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, f"flat-ros train failed ({done.returncode}):\n{done.stderr[-3000:]}"
     return done, out
 
 
-def test_train_command_exits_0_with_a_json_summary(tiny_run: tuple[subprocess.CompletedProcess, Path]) -> None:
+def test_train_command_prints_a_json_summary(tiny_run: Run) -> None:
+    """The last line of stdout is the run's summary: steps, output directory, last validation, final loss."""
     done, out = tiny_run
-    assert done.returncode == 0, done.stderr[-3000:]
     summary = json.loads(done.stdout.strip().splitlines()[-1])
     assert summary["steps"] == 4
     assert Path(summary["output_dir"]) == out
@@ -77,7 +81,7 @@ def test_train_command_exits_0_with_a_json_summary(tiny_run: tuple[subprocess.Co
     assert summary["wall_seconds"] > 0
 
 
-def test_metrics_csv_rows(tiny_run: tuple[subprocess.CompletedProcess, Path]) -> None:
+def test_metrics_csv_rows(tiny_run: Run) -> None:
     """A train row per step (log_every 1) with the loss terms and the decayed learning rate; a validation row per
     epoch with metrics in their ranges."""
     _, out = tiny_run
@@ -100,8 +104,7 @@ def test_metrics_csv_rows(tiny_run: tuple[subprocess.CompletedProcess, Path]) ->
         assert 0.0 <= row["median_rre"] <= 180.0 and row["median_rte"] >= 0.0
 
 
-def test_checkpoints_load_into_the_model_and_the_registrar(tiny_run: tuple[subprocess.CompletedProcess, Path]
-                                                          ) -> None:
+def test_checkpoints_load_into_the_model_and_the_registrar(tiny_run: Run) -> None:
     """last/best weights load with load_weights and FlatRegistrar(weights=...), and hold the weights of the
     resumable state (read with weights_only=True)."""
     _, out = tiny_run
@@ -127,7 +130,8 @@ def test_checkpoints_load_into_the_model_and_the_registrar(tiny_run: tuple[subpr
 def _final_state(trainer: Trainer) -> dict[str, Any]:
     return {"step": trainer.step, "lr": trainer.optimizer.param_groups[0]["lr"],
             "model": {k: v.clone() for k, v in trainer.objective.state_dict().items()},
-            "adam": {i: {k: v.clone() for k, v in s.items()} for i, s in trainer.optimizer.state_dict()["state"].items()}}
+            "adam": {index: {k: v.clone() for k, v in moments.items()}
+                     for index, moments in trainer.optimizer.state_dict()["state"].items()}}
 
 
 def test_exact_resume(tmp_path: Path) -> None:
@@ -155,12 +159,12 @@ def test_exact_resume(tmp_path: Path) -> None:
 
 
 def test_resume_in_a_new_directory_starts_a_new_run(tmp_path: Path) -> None:
+    """--resume on a directory with no run in it starts at step 0 (a restart loop may always pass it)."""
     trainer = Trainer(_tiny(), device="cpu", output_dir=str(tmp_path / "new"), resume=True, quiet=True)
     assert trainer.step == 0
 
 
-def test_resume_without_state_next_to_a_runs_outputs_is_an_error(tiny_run: tuple[subprocess.CompletedProcess, Path],
-                                                                 tmp_path: Path) -> None:
+def test_resume_without_state_next_to_a_runs_outputs_is_an_error(tiny_run: Run, tmp_path: Path) -> None:
     """The outputs of a run but no last_state.pt: starting over would mix two runs, so it stops and says why."""
     run = tmp_path / "run"
     shutil.copytree(tiny_run[1], run, ignore=shutil.ignore_patterns(STATE_FILE))
@@ -191,8 +195,9 @@ def _not_a_state(path: Path) -> None:
                                              (_garbage, "not a readable training state"),
                                              (_pickled_object, "not a readable training state"),
                                              (_not_a_state, "not a training state written by this trainer")])
-def test_corrupt_state_on_resume_is_a_clear_error(tiny_run: tuple[subprocess.CompletedProcess, Path],
-                                                  tmp_path: Path, damage: Any, message: str) -> None:
+def test_corrupt_state_on_resume_is_a_clear_error(tiny_run: Run, tmp_path: Path, damage: Any, message: str) -> None:
+    """Truncated, random, pickling an object (refused by weights_only loading) or not a trainer state: each is a
+    ValueError naming the file, before any training."""
     run = tmp_path / "run"
     shutil.copytree(tiny_run[1], run)
     damage(run / STATE_FILE)
@@ -200,7 +205,7 @@ def test_corrupt_state_on_resume_is_a_clear_error(tiny_run: tuple[subprocess.Com
         Trainer(_tiny(), device="cpu", output_dir=str(run), resume=True, quiet=True)
 
 
-def test_train_command_reports_a_corrupt_state(tiny_run: tuple[subprocess.CompletedProcess, Path], tmp_path: Path,
+def test_train_command_reports_a_corrupt_state(tiny_run: Run, tmp_path: Path,
                                                capsys: pytest.CaptureFixture[str]) -> None:
     """Through the command line the same problem is one line on stderr and exit status 2, not a traceback."""
     run = tmp_path / "run"
@@ -234,6 +239,7 @@ def test_paper_recipes_build_a_trainer(recipe: str, preset: str, tmp_path: Path)
 @pytest.mark.parametrize("data, message", [({"source": "pairs", "data_dir": None}, "set data.data_dir"),
                                            ({"source": "bags"}, "unknown data source 'bags'")])
 def test_bad_data_source_is_a_clear_error(data: dict[str, Any], message: str, tmp_path: Path) -> None:
+    """A file source without data.data_dir, or an unknown source, is a ValueError saying which."""
     cfg = _tiny()
     cfg["data"].update(data)
     with pytest.raises(ValueError, match=message):

@@ -321,6 +321,15 @@ class NodeLink:
                                              f"{self.address.topic('quality')}, ...) never matched")
         return settings
 
+    def best_effort_inputs(self, roles: Sequence[str]) -> list[str]:
+        """The node's input topics it subscribes best effort (its sensor-data default), which can lose large clouds:
+        a replay waits for every result, so each loss costs a timeout."""
+        from rclpy.qos import ReliabilityPolicy
+
+        topics = [self.address.topic(role) for role in roles]
+        return [topic for topic in topics for info in self.node.get_subscriptions_info_by_topic(topic)
+                if info.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT]
+
     def _wait(self, predicate: Callable[[], bool], deadline: float, alive: Callable[[], None] | None,
               what: str) -> None:
         while not predicate():
@@ -566,6 +575,10 @@ def play(inputs: EvalInputs, pairs: Sequence[Pair], options: PlayOptions, out_di
     with NodeLink(options.address, domain_id=options.domain_id, publish_clock=options.publish_clock) as link:
         settings = link.connect(options.discovery_timeout_s, alive)
         check_pairs(pairs, settings.mode, inputs.single_topic)
+        best_effort = link.best_effort_inputs(settings.roles)
+        if best_effort:
+            print(f"note: the node subscribes {', '.join(best_effort)} best effort; large clouds can be lost (each "
+                  "loss waits out --timeout): set its qos_overrides.<topic>.subscription.reliability to reliable")
         link.start_recording(out_dir / "node_bag", options.storage)
         registrar = NodeRegistrar(link, settings, frames, options.timeout_s, options.rate,
                                   options.stamp_offset_ns, on_result)
@@ -573,7 +586,8 @@ def play(inputs: EvalInputs, pairs: Sequence[Pair], options: PlayOptions, out_di
         time.sleep(0.2)  # let trailing outputs (e.g. ~/transform) reach the recording
         report = {"node": options.address.full_name, "domain_id": link.context.get_domain_id(),
                   "settings": asdict(settings), "clock": options.publish_clock,
-                  "stamp_offset_ns": options.stamp_offset_ns, "requests": registrar.requests,
+                  "stamp_offset_ns": options.stamp_offset_ns, "best_effort_inputs": best_effort,
+                  "requests": registrar.requests,
                   "without_result": registrar.timeouts, "output_bag": str(out_dir / "node_bag"),
                   "pipeline": dict(link.pipeline)}
     (out_dir / "node.json").write_text(json.dumps(report, indent=2), encoding="utf-8")

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import functools
 import gc
-import os
 import sys
 import threading
 import time
@@ -52,14 +51,20 @@ INPUT_QOS_POLICIES = (QoSPolicyKind.HISTORY, QoSPolicyKind.DEPTH, QoSPolicyKind.
                       QoSPolicyKind.DURABILITY)
 
 
-def resident_memory_mb() -> float:
-    """Resident set size of this process in MiB (Linux /proc; peak RSS elsewhere)."""
+def process_memory_mb() -> tuple[float, float]:
+    """(resident, anonymous resident) memory of this process in MiB.
+
+    The anonymous part (heap, arrays, tensors) is what grows with a leak; the rest of the resident set is mapped
+    library code that the kernel drops and reloads under memory pressure. Outside Linux both are the peak RSS.
+    """
     try:
-        with open("/proc/self/statm", "r", encoding="ascii") as handle:
-            return int(handle.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
-    except OSError:
+        with open("/proc/self/status", "r", encoding="ascii") as handle:
+            fields = dict(line.split(":", 1) for line in handle if ":" in line)
+        return int(fields["VmRSS"].split()[0]) / 1024.0, int(fields["RssAnon"].split()[0]) / 1024.0
+    except (OSError, KeyError, ValueError):
         import resource
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        return peak, peak
 
 
 def describe_qos(profile: QoSProfile) -> str:
@@ -164,7 +169,7 @@ class RegistrationNode(Node):
         self._last = LastResult()
         self.enabled = True
         self._rng = np.random.default_rng(0)
-        self._rss_start_mb = resident_memory_mb()
+        self._memory_start_mb = process_memory_mb()
         self._input_delay_s: dict[str, float] = {}
         self._logged_drops: Counter[str] = Counter()
         self._known_publishers: set[tuple[str, bytes]] = set()
@@ -477,9 +482,10 @@ class RegistrationNode(Node):
             result_values = {**self._tally.as_dict(), **self._last.figures}
             last = self._last
         errors = dict(sorted(self.events.counts().items()))
+        rss, anon = process_memory_mb()
         resources = {"method": self._registrar.name, "device": self._registrar.device,
-                     "trained": getattr(self._registrar, "trained", True),
-                     "rss_mb": resident_memory_mb(), "rss_start_mb": self._rss_start_mb}
+                     "trained": getattr(self._registrar, "trained", True), "rss_mb": rss, "rss_anon_mb": anon,
+                     "rss_start_mb": self._memory_start_mb[0], "rss_anon_start_mb": self._memory_start_mb[1]}
         return [
             messages.diagnostic_status(f"{name}: pipeline", HARDWARE_ID, pipe_level,
                                        f"{dropped} dropped" if dropped else "ok", pipeline),

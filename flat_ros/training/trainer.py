@@ -224,7 +224,8 @@ class Trainer:
                 if self.ctx.is_main:
                     last_val = self.run_validation()
                 if not self.quiet:
-                    bar.write(f"step {self.step}: validation {json.dumps({k: round(v, 4) for k, v in last_val.items()})}")
+                    rounded = {k: round(v, 4) for k, v in last_val.items()}
+                    bar.write(f"step {self.step}: validation {json.dumps(rounded)}")
             if self.step % every == 0 or self.step == self.total_steps:
                 self.save_checkpoint()
         bar.close()
