@@ -4,11 +4,11 @@ An in-process node (fpfh_ransac on small clouds of the furnished test room, so t
 2-core CPU) receives N source/target pairs at a fixed rate over Fast DDS, each pair stamped with the wall clock
 when it is published. The probe records every ~/pose; the figures come from the node's outputs:
 
-- processed and dropped-by-reason counts (from /diagnostics; the pipeline must balance),
+- processed and dropped-by-reason counts (the node's pipeline diagnostics; the pipeline must balance),
 - latency from the source stamp to the pose's arrival (median, p95),
 - the process's resident memory, and its anonymous part (heap: what a leak grows; the rest is library code the
   kernel may evict under memory pressure), after a warm-up, every 100 pairs and after the last pair (growth in
-  percent; the probe in the same process keeps only the poses, so what it records barely counts),
+  percent; the probe in the same process keeps only the poses, a few hundred bytes each),
 - accuracy of the poses against the ground truth,
 - the ratio of the node's median latency to the bare registrar's median time on the same pairs, measured in the
   same process (the node's overhead: conversion, pairing, queueing, publishing, DDS).
@@ -35,7 +35,7 @@ from node_harness import NodeHarness, Room, motion, wait_for  # noqa: E402  (tes
 from flat_ros.geometry.transforms import rotation_error_deg, translation_error  # noqa: E402
 from flat_ros.io.pointcloud2 import create_xyz_cloud  # noqa: E402
 from flat_ros.registration.factory import build_registrar  # noqa: E402
-from flat_ros.ros.messages import matrix_from_pose, to_ns, to_time  # noqa: E402
+from flat_ros.ros.messages import matrix_from_pose, status_values, to_ns, to_time  # noqa: E402
 from flat_ros.ros.node import process_memory_mb  # noqa: E402
 
 WARMUP_PAIRS = 20
@@ -104,7 +104,8 @@ def run(args: argparse.Namespace) -> int:
         wait_for(lambda: sum(harness.node.engine.accounting().pending.values()) == 0, 60.0)
         time.sleep(1.0)
         memory[args.pairs] = process_memory_mb()
-        values = harness.diagnostics("pipeline")
+        node = harness.node
+        values = status_values(node.diagnostic_statuses(node.engine.accounting())[0])
     finally:
         harness.close()
         context.try_shutdown()

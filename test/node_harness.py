@@ -105,7 +105,7 @@ class NodeHarness:
 
     ``overrides`` are node parameters (qos_overrides included, by their full names); ``input_qos`` is the QoS
     profile of the probe's publishers (reliable, depth 50 unless given); ``record`` names the outputs to subscribe
-    to and keep (all unless given; /diagnostics always).
+    to and keep, ``diagnostics`` included (all unless given).
     """
 
     NAMESPACE = "/test"
@@ -137,7 +137,8 @@ class NodeHarness:
             self.probe.create_subscription(msg_type, f"{self.base}/{name}", self._recorder(name), 50)
             for name, msg_type in outputs.items() if record is None or name in record
             if name != "accumulated_pose" or self.node.pub_accumulated is not None]
-        self.probe.create_subscription(DiagnosticArray, "/diagnostics", self._recorder("diagnostics"), 50)
+        if record is None or "diagnostics" in record:
+            self.probe.create_subscription(DiagnosticArray, "/diagnostics", self._recorder("diagnostics"), 50)
         qos = input_qos or QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
         self.publishers = {role: self.probe.create_publisher(PointCloud2, f"{self.base}/{role}", qos)
                            for role in self.node.engine.roles()}

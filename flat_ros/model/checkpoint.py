@@ -21,6 +21,8 @@ ARCHITECTURE_SECTIONS = ("preprocessing", "backbone", "transformer", "cross_geom
 #: Keys inside those sections that may differ at inference without invalidating the weights.
 RUNTIME_KEYS = {"preprocessing": ("max_points", "min_points", "range_crop"),
                 "coarse_matching": ("tau_c", "max_correspondences", "min_correspondences", "sinkhorn_iterations")}
+#: Longest JSON header a safetensors file may declare (the safetensors library's own limit, 100 MB).
+_MAX_HEADER_BYTES = 100_000_000
 
 
 class CheckpointError(ValueError):
@@ -48,6 +50,32 @@ def save_weights(path: str | Path, model: torch.nn.Module, cfg: dict[str, Any],
     save_file(tensors, str(path), metadata=metadata)
 
 
+def _truncation(path: Path) -> str | None:
+    """How ``path`` falls short of the size its safetensors header declares, or None when it does not.
+
+    The layout is an 8-byte little-endian header length, the JSON header, then the tensor bytes whose extent the
+    header's ``data_offsets`` give. A length beyond _MAX_HEADER_BYTES or a header that is not such JSON means the
+    file is not safetensors at all (None: the caller reports that instead).
+    """
+    size = path.stat().st_size
+    with open(path, "rb") as handle:
+        prefix = handle.read(8)
+        if len(prefix) < 8:
+            return f"it holds {size} bytes, less than the 8-byte header length"
+        header_bytes = int.from_bytes(prefix, "little")
+        if header_bytes > _MAX_HEADER_BYTES:
+            return None
+        if 8 + header_bytes > size:
+            return f"its header declares {header_bytes} bytes, the file holds {size - 8} after the length"
+        try:
+            header = json.loads(handle.read(header_bytes))
+            ends = [int(entry["data_offsets"][1]) for key, entry in header.items() if key != "__metadata__"]
+        except (ValueError, TypeError, KeyError, IndexError, AttributeError):
+            return None
+    expected = 8 + header_bytes + max(ends, default=0)
+    return f"it holds {size} bytes, its header declares {expected}" if size < expected else None
+
+
 def read_metadata(path: str | Path) -> dict[str, Any]:
     """The decoded metadata of a weights file (raises CheckpointError when unreadable)."""
     path = Path(path)
@@ -57,6 +85,9 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
         with safe_open(str(path), framework="pt") as handle:
             raw = handle.metadata() or {}
     except (SafetensorError, OSError, ValueError) as error:
+        short = _truncation(path)
+        if short:
+            raise CheckpointError(f"weights file {path} is truncated: {short}") from error
         raise CheckpointError(f"weights file {path} is not a readable safetensors file ({error})") from error
     if raw.get("format") != FORMAT:
         raise CheckpointError(f"weights file {path} is not a flat_ros weights file (format={raw.get('format')!r})")

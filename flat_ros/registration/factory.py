@@ -5,19 +5,25 @@ from typing import Any
 
 from flat_ros.registration.result import Registrar
 
-METHODS = ("flat", "fpfh_ransac")
+METHODS = ("flat", "fpfh_ransac", "icp")
 
 
 def build_registrar(method: str = "flat", preset: str = "indoor", weights: str | None = None,
                     device: str = "auto", refine: str = "none", **options: Any) -> Registrar:
-    """A registrar for ``method`` ('flat' or 'fpfh_ransac'), configured from ``preset``.
+    """A registrar for ``method`` ('flat', 'fpfh_ransac' or 'icp' from identity), configured from ``preset``.
 
-    ``fpfh_ransac`` takes its voxel size from ``options['voxel_size']``, else 5 cm indoor / 0.5 m outdoor.
+    ``fpfh_ransac`` takes its voxel size from ``options['voxel_size']``, else 5 cm indoor / 0.5 m outdoor; the
+    classical baselines have no refinement stage, so ``refine`` other than 'none' is an error for them.
     """
+    if method != "flat" and refine != "none":
+        raise ValueError(f"refinement '{refine}' is only available with method 'flat' ('{method}' has none)")
     if method == "fpfh_ransac":
         from flat_ros.registration.baseline import FpfhRansacRegistrar
         voxel = options.pop("voxel_size", 0.05 if preset.startswith("indoor") else 0.5)
         return FpfhRansacRegistrar(voxel_size=voxel, **options)
+    if method == "icp":
+        from flat_ros.registration.icp_baseline import IcpRegistrar
+        return IcpRegistrar(preset)
     if method == "flat":
         from flat_ros.registration.flat_registrar import FlatRegistrar
         return FlatRegistrar(preset=preset, weights=weights, device=device, refine=refine, **options)

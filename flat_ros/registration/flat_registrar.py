@@ -24,6 +24,10 @@ from flat_ros.utils.timing import StageTimer
 LOG = logging.getLogger(__name__)
 UNTRAINED_WARNING = "model is UNTRAINED (no weights loaded): its transforms are meaningless"
 REFINE_METHODS = ("none", "kiss_icp", "open3d")
+#: Most superpoints (coarsest pyramid stage) per cloud. The transformer's memory grows with N x M: on the indoor
+#: preset it added 1.3 GB at N = M = 1500, so 2000 stays inside the 3 GB target. ``max_points`` does not bound
+#: this: a wide cloud (a LiDAR scan under the indoor preset: 7000 superpoints) would exhaust memory instead.
+MAX_SUPERPOINTS = 2000
 
 
 def select_device(device: str) -> torch.device:
@@ -35,6 +39,21 @@ def select_device(device: str) -> torch.device:
     if device != "cpu" and not device.startswith("cuda"):
         raise ValueError(f"unknown device '{device}' (auto, cpu, cuda)")
     return torch.device(device)
+
+
+def _num_rows(points: Any) -> int:
+    """Rows of an input cloud for a failure report (0 for scalars), whatever its shape."""
+    shape = np.shape(points)
+    return int(shape[0]) if shape else 0
+
+
+def _check_superpoints(pyramid: Pyramid, name: str) -> None:
+    """InvalidCloudError when the coarsest stage holds more than MAX_SUPERPOINTS points."""
+    count = int(pyramid.points[-1].shape[0])
+    if count > MAX_SUPERPOINTS:
+        raise InvalidCloudError("too_large", f"{name} cloud spans {count} superpoints (coarsest pyramid stage), more "
+                                f"than {MAX_SUPERPOINTS}: crop its range (preprocessing.range_crop) or use a preset "
+                                "with a coarser voxel (outdoor for LiDAR scans)")
 
 
 class FlatRegistrar:
@@ -109,10 +128,12 @@ class FlatRegistrar:
                 tgt_down = self._prepare(tgt, "target", warnings)
                 pyr_src = self._pyramid(src_down)
                 pyr_tgt = self._pyramid(tgt_down)
+                _check_superpoints(pyr_src, "source")
+                _check_superpoints(pyr_tgt, "target")
         except InvalidCloudError as error:
             result = RegistrationResult.failed(str(error), self.name, self.device, timer.seconds,
-                                               num_source_points=np.asarray(source).shape[0],
-                                               num_target_points=np.asarray(target).shape[0])
+                                               num_source_points=_num_rows(source),
+                                               num_target_points=_num_rows(target))
             result.warnings = warnings
             return result
         with torch.inference_mode():

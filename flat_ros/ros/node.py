@@ -157,7 +157,8 @@ class RegistrationNode(Node):
         self._cpu_registrar: Registrar | None = None
         ignored = parameters.flat_only_settings(self._values)
         if ignored:
-            self.get_logger().warning(f"parameters {ignored} apply to method 'flat' only; fpfh_ransac ignores them")
+            self.get_logger().warning(f"parameters {ignored} apply to method 'flat' only; "
+                                      f"{self._values['method']} ignores them")
         mode = str(self._values["mode"])
         self.engine = PairingEngine(mode, float(self._values["sync_tolerance"]), int(self._values["queue_size"]),
                                     parameters.keyframe_policy(self._values),

@@ -207,6 +207,8 @@ def registrar_kwargs(values: dict[str, Value]) -> dict[str, Any]:
     kwargs: dict[str, Any] = {"method": values["method"], "preset": values["preset"],
                               "weights": values["weights"] or None, "device": values["device"],
                               "refine": values["refinement"]}
+    if values["method"] != "flat":
+        kwargs["refine"] = "none"  # the baselines have no refinement stage (flat_only_settings warns)
     if values["method"] == "fpfh_ransac":
         if values["voxel_size"] > 0:
             kwargs["voxel_size"] = float(values["voxel_size"])
@@ -234,8 +236,8 @@ def registrar_kwargs(values: dict[str, Value]) -> dict[str, Any]:
 
 
 def flat_only_settings(values: dict[str, Value]) -> list[str]:
-    """Names of set flat-only parameters, which ``fpfh_ransac`` ignores (the node warns about them)."""
-    if values["method"] != "fpfh_ransac":
+    """Names of set flat-only parameters, which the baselines ignore (the node warns about them)."""
+    if values["method"] == "flat":
         return []
     unset = {"max_points": 0, "range_crop_max": 0.0, "tau_c": -1.0, "max_correspondences": 0, "estimator": "",
              "refinement": "none", "weights": ""}

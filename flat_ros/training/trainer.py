@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import pickle
 import platform
 import time
@@ -226,7 +225,7 @@ class Trainer:
                 if not self.quiet:
                     rounded = {k: round(v, 4) for k, v in last_val.items()}
                     bar.write(f"step {self.step}: validation {json.dumps(rounded)}")
-            if self.step % every == 0 or self.step == self.total_steps:
+            if self.step % every == 0:
                 self.save_checkpoint()
         bar.close()
         if self.ctx.is_main and self.total_steps % self.steps_per_epoch != 0:
@@ -237,4 +236,4 @@ class Trainer:
         shutdown_distributed()
         return {"steps": self.step, "wall_seconds": self.wall_seconds, "validation": last_val,
                 "output_dir": str(self.output_dir),
-                "final_loss": running.get("loss", math.nan)}
+                "final_loss": running.get("loss")}
