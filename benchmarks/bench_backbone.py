@@ -92,7 +92,7 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     clouds = indoor_clouds(REAL)
     fpfh = FpfhRansacRegistrar(voxel_size=0.05)
-    baseline = {name: median_seconds(lambda: fpfh._features(raw.astype(np.float64)), args.repeats)[:2]
+    baseline = {name: median_seconds(lambda: fpfh.features(raw.astype(np.float64)), args.repeats)[:2]
                 for name, raw in clouds}
     print(f"{len(clouds)} indoor clouds, {args.threads} torch threads, median of {args.repeats} runs, times in ms; "
           f"peak RSS after FPFH: {peak_memory_mb():.0f} MB")

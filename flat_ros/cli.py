@@ -7,11 +7,12 @@ import os
 import pkgutil
 import sys
 
-# OpenMP threads that spin while waiting make torch several times slower when the cores are shared (other
-# processes, the ROS executor); set before torch is first imported by a sub-command. Users may override.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
 from flat_ros import commands
+
+# OpenMP threads that spin while waiting make torch several times slower when the cores are shared (other
+# processes, the ROS executor); set before torch is first imported by a sub-command (the package
+# ``flat_ros.commands`` itself imports nothing). Users may override.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -67,6 +67,19 @@ def merge(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def config_value(cfg: dict[str, Any], section: str, key: str) -> Any:
+    """``cfg[key]`` of the preset section ``section``, or a ValueError naming the missing key.
+
+    The one place that reads a key of a preset section, so that a missing key is reported the same way (section
+    and key named) by every module built from the configuration.
+    """
+    if not isinstance(cfg, dict):
+        raise ValueError(f"configuration section '{section}' must be a mapping, got {type(cfg).__name__}")
+    if key not in cfg:
+        raise ValueError(f"configuration section '{section}' lacks the key '{key}'")
+    return cfg[key]
+
+
 def resolve_weights(cfg: dict[str, Any], weights: str | os.PathLike | None) -> Path | None:
     """The weights file to load: the explicit argument, else the preset's default inside the package, else None."""
     if weights is not None:

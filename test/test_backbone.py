@@ -1,8 +1,6 @@
 """KPConv layers and the KPConv-FPN: shapes under both presets, the influence formula, padding, gradients."""
 from __future__ import annotations
 
-from typing import Iterator
-
 import numpy as np
 import pytest
 import torch
@@ -13,14 +11,7 @@ from flat_ros.geometry.pyramid import Pyramid, build_pyramid
 from flat_ros.model.backbone import KPConvFPN
 from flat_ros.model.kpconv import KPConv, KernelGeometry, kernel_influence, kernel_points, max_pool
 
-
-@pytest.fixture(autouse=True, scope="module")
-def single_thread() -> Iterator[None]:
-    """One torch thread: these small problems gain nothing from two, and the shared machine stays responsive."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 
 def room_cloud(extent: float, count: int, seed: int = 0) -> np.ndarray:

@@ -12,14 +12,7 @@ from flat_ros.config import load_config
 from flat_ros.geometry.transforms import random_rotation
 from flat_ros.model.cross_geometry import compute_cross_geometry, entropic_gromov_wasserstein, plan_similarity
 
-
-@pytest.fixture(autouse=True, scope="module")
-def single_thread():
-    """One intra-op thread: these small tensors run faster so, above all on the shared, loaded 2-core machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -93,9 +93,9 @@ def test_model_overfits_one_synthetic_pair():
         optimizer.zero_grad()
         terms["loss"].backward()
         optimizer.step()
-        coarse.append(float(terms["coarse"]))
-        matching.append(float(terms["coarse"] + terms["fine"]))
-        inlier_ratio.append(float(terms["inlier_ratio"]))
+        coarse.append(terms["coarse"].item())
+        matching.append((terms["coarse"] + terms["fine"]).item())
+        inlier_ratio.append(terms["inlier_ratio"].item())
 
     # Mean of the last five steps, so one noisy step neither passes nor fails the test.
     final_matching = statistics.mean(matching[-5:])

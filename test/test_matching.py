@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from flat_ros.config import load_config
-from flat_ros.matching import config_value
+from flat_ros.config import config_value, load_config
 from flat_ros.matching.coarse import CoarseMatcher
 from flat_ros.matching.fine import FineMatcher
 from flat_ros.matching.patches import group_points

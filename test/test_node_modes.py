@@ -8,20 +8,11 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from flat_ros.geometry.transforms import apply_transform, invert_transform
 from flat_ros.io.pointcloud2 import read_points, read_xyz
-from flat_ros.ros.messages import CORRESPONDENCE_FIELDS, matrix_from_pose, to_ns
-from node_harness import ROOM_POINTS, ROOM_VOXEL, Room, assert_close, harnesses, motion, stamp, wait_for
+from flat_ros.interface import CORRESPONDENCE_FIELDS
+from flat_ros.ros.messages import matrix_from_pose, to_ns
+from node_harness import ROOM_POINTS, ROOM_VOXEL, Room, assert_close, motion, stamp, wait_for
 
 pytestmark = pytest.mark.ros
-
-
-@pytest.fixture(scope="module")
-def room() -> Room:
-    return Room()
-
-
-@pytest.fixture
-def harness_factory(ros_context):
-    yield from harnesses(ros_context)
 
 
 def test_pair_mode(harness_factory, room: Room) -> None:

@@ -13,23 +13,12 @@ from flat_ros.io.pointcloud2 import create_cloud, create_xyz_cloud
 from flat_ros.registration.factory import build_registrar
 from flat_ros.ros.messages import matrix_from_pose, to_ns, to_time
 from flat_ros.ros.node import EventLog, RegistrationNode
-from node_harness import (ROOM_POINTS, ROOM_VOXEL, NodeHarness, Room, assert_close, harnesses, motion, stamp,
-                          wait_for)
+from node_harness import ROOM_POINTS, ROOM_VOXEL, NodeHarness, Room, assert_close, motion, stamp, wait_for
 
 pytestmark = pytest.mark.ros
 SOURCE_TOPIC = f"{NodeHarness.NAMESPACE}/flat_registration_node/source"
 RELIABLE_INPUT = {f"qos_overrides.{SOURCE_TOPIC}.subscription.reliability": "reliable",
                   f"qos_overrides.{SOURCE_TOPIC}.subscription.depth": 50}
-
-
-@pytest.fixture(scope="module")
-def room() -> Room:
-    return Room()
-
-
-@pytest.fixture
-def harness_factory(ros_context):
-    yield from harnesses(ros_context)
 
 
 def send_good_pair(harness: NodeHarness, room: Room, seconds: float, truth: np.ndarray, seed: int = 0) -> None:

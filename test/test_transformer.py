@@ -15,14 +15,7 @@ from flat_ros.model.embedding import SinusoidLookup, sinusoidal_embedding
 from flat_ros.model.local_attention import LocalGeometricSelfAttention
 from flat_ros.model.transformer import FullGeometricTransformer
 
-
-@pytest.fixture(autouse=True, scope="module")
-def single_thread():
-    """One intra-op thread: these small tensors run faster so, above all on the shared, loaded 2-core machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 from flat_ros.bags.ground_truth import RIGID_TOLERANCE
 from flat_ros.bags.reader import POINTCLOUD2, default_typestore
 from flat_ros.geometry.transforms import is_rigid
+from flat_ros.io.correspondence_cloud import correspondence_cloud
 from flat_ros.io.pointcloud2 import create_cloud
 from flat_ros.registration.result import Correspondences
 
@@ -100,28 +101,15 @@ class BagWriter:
         fields = {"x": points[:, 0].astype(np.float32), "y": points[:, 1].astype(np.float32),
                   "z": points[:, 2].astype(np.float32)}
         fields.update(extra_fields or {})
-        self._write_fields(topic, stamp_ns, frame_id, fields)
+        message = create_cloud(fields, header=self.header(stamp_ns, frame_id), message_class=self.types[POINTCLOUD2])
+        self.write(topic, POINTCLOUD2, stamp_ns, message)
 
     def write_correspondences(self, topic: str, stamp_ns: int, frame_id: str, matches: Correspondences,
                               inlier_mask: np.ndarray) -> None:
-        """Matched pairs, one point per correspondence.
-
-        x, y, z: the target point (target frame ``frame_id``, so the cloud overlays the target scan);
-        source_x, source_y, source_z: the source point in the source frame; score; inlier (1 or 0).
-        """
-        if len(inlier_mask) != len(matches):
-            raise ValueError(f"inlier mask has {len(inlier_mask)} entries for {len(matches)} correspondences")
-        fields = {"x": matches.target[:, 0], "y": matches.target[:, 1], "z": matches.target[:, 2],
-                  "source_x": matches.source[:, 0], "source_y": matches.source[:, 1],
-                  "source_z": matches.source[:, 2]}
-        fields = {name: np.asarray(values, dtype=np.float32) for name, values in fields.items()}
-        fields["score"] = np.asarray(matches.scores, dtype=np.float32)
-        fields["inlier"] = np.asarray(inlier_mask, dtype=np.uint8)
-        self._write_fields(topic, stamp_ns, frame_id, fields)
-
-    def _write_fields(self, topic: str, stamp_ns: int, frame_id: str, fields: dict[str, np.ndarray]) -> None:
-        message = create_cloud(fields, header=self.header(stamp_ns, frame_id),
-                               message_class=self.types[POINTCLOUD2])
+        """Matched pairs, one point per correspondence, in the target frame ``frame_id`` (so the cloud overlays the
+        target scan); the layout is :func:`flat_ros.io.correspondence_cloud.correspondence_cloud`'s."""
+        message = correspondence_cloud(matches, inlier_mask, header=self.header(stamp_ns, frame_id),
+                                       message_class=self.types[POINTCLOUD2])
         self.write(topic, POINTCLOUD2, stamp_ns, message)
 
     def pose(self, T: np.ndarray) -> Any:

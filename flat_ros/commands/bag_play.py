@@ -15,8 +15,9 @@ from flat_ros.commands.bag_eval import (add_input_arguments, add_loop_policy_arg
                                         format_summary, ground_truth_from_args, inputs_from_args,
                                         overlap_radius_from_args, print_skips, protocol_from_args)
 from flat_ros.evaluation.bag_eval import EvalInputs, evaluate_bag, make_pairs
-from flat_ros.evaluation.bag_play import NODE_NAME, NodeAddress, NodeRegistrar, PlayOptions, play
+from flat_ros.evaluation.bag_play import NodeAddress, NodeRegistrar, PlayOptions, play
 from flat_ros.evaluation.loop_closure import AcceptancePolicy, check_loops, read_candidates
+from flat_ros.interface import NODE_NAME
 
 NAME = "bag-play"
 HELP = ("replay a bag's clouds (and /clock) into a running registration node over DDS, record its outputs and "

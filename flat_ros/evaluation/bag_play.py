@@ -41,21 +41,21 @@ from flat_ros.bags.pair_policies import Pair
 from flat_ros.bags.reader import POINTCLOUD2, CloudFrame, default_typestore, stamp_to_ns
 from flat_ros.bags.writer import POSE_STAMPED, BagWriter
 from flat_ros.evaluation.bag_eval import EvalInputs
-from flat_ros.io.pointcloud2 import create_xyz_cloud, read_points
+from flat_ros.interface import (ACCUMULATED_POSE, CORRESPONDENCES, DIAGNOSTICS_TOPIC, NODE_NAME, POSE,
+                                POSE_WITH_COVARIANCE, QUALITY, RESET, TRANSFORM)
+from flat_ros.io.correspondence_cloud import read_correspondence_cloud
+from flat_ros.io.pointcloud2 import create_xyz_cloud
+from flat_ros.pairing import SOURCE, TARGET
 from flat_ros.registration.result import Correspondences, RegistrationResult
 
-#: The node's default name (flat_ros.ros.node.NODE_NAME, which cannot be imported here without rclpy).
-NODE_NAME = "flat_registration_node"
 SUPPORTED_MODES = ("pair", "sequential")
-SOURCE, TARGET = "source", "target"
 DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
-DIAGNOSTICS_TOPIC = "/diagnostics"
 #: The node's outputs (private topic names) that are recorded, with their types.
-NODE_OUTPUTS = {"pose": POSE_STAMPED, "pose_with_covariance": "geometry_msgs/msg/PoseWithCovarianceStamped",
-                "transform": "geometry_msgs/msg/TransformStamped", "correspondences": POINTCLOUD2,
-                "quality": DIAGNOSTIC_ARRAY, "accumulated_pose": POSE_STAMPED}
+NODE_OUTPUTS = {POSE: POSE_STAMPED, POSE_WITH_COVARIANCE: "geometry_msgs/msg/PoseWithCovarianceStamped",
+                TRANSFORM: "geometry_msgs/msg/TransformStamped", CORRESPONDENCES: POINTCLOUD2,
+                QUALITY: DIAGNOSTIC_ARRAY, ACCUMULATED_POSE: POSE_STAMPED}
 #: Outputs a result is assembled from (the verdict, the matches, the pose when accepted).
-REPLY_OUTPUTS = ("quality", "correspondences", "pose")
+REPLY_OUTPUTS = (QUALITY, CORRESPONDENCES, POSE)
 #: Node parameters bag-play reads before it sends anything.
 SETTING_NAMES = ("mode", "method", "preset", "use_sim_time", "keyframe_distance", "keyframe_angle_deg",
                  "keyframe_count")
@@ -165,19 +165,6 @@ class NodeReply:
             return float("nan")
 
 
-def matches_from_cloud(message: Any) -> tuple[Correspondences, np.ndarray]:
-    """Correspondences and the inlier mask from a ``~/correspondences`` cloud (x, y, z: target point; source_x,
-    source_y, source_z: source point; score; inlier)."""
-    columns = read_points(message)
-    missing = [name for name in ("source_x", "source_y", "source_z", "score", "inlier") if name not in columns]
-    if missing:
-        raise ValueError(f"the node's correspondence cloud lacks the field(s) {missing}")
-    target = np.stack([columns[a] for a in ("x", "y", "z")], axis=1).astype(float)
-    source = np.stack([columns[f"source_{a}"] for a in ("x", "y", "z")], axis=1).astype(float)
-    matches = Correspondences(source, target, np.asarray(columns["score"], dtype=float))
-    return matches, np.asarray(columns["inlier"]).astype(bool)
-
-
 def result_from_reply(reply: NodeReply, method: str, source: CloudFrame, target: CloudFrame,
                       seconds: float) -> RegistrationResult:
     """The node's outputs for one pair as a RegistrationResult: successful only when the node accepted it."""
@@ -193,7 +180,7 @@ def result_from_reply(reply: NodeReply, method: str, source: CloudFrame, target:
     if reply.pose.header.frame_id != target.frame_id:
         warnings.append(f"pose is in frame '{reply.pose.header.frame_id}', the target cloud in '{target.frame_id}'")
     if reply.correspondences is not None:
-        matches, inliers = matches_from_cloud(reply.correspondences)
+        matches, inliers = read_correspondence_cloud(reply.correspondences)
     else:
         matches, inliers = Correspondences.empty(), np.zeros(0, dtype=bool)
         warnings.append("the node's ~/correspondences did not arrive in time")
@@ -318,7 +305,7 @@ class NodeLink:
                     and all(self._outputs[name].get_publisher_count() > 0 for name in REPLY_OUTPUTS))
 
         self._wait(matched, deadline, alive, f"the node's topics ({', '.join(self.address.topic(r) for r in roles)}, "
-                                             f"{self.address.topic('quality')}, ...) never matched")
+                                             f"{self.address.topic(QUALITY)}, ...) never matched")
         return settings
 
     def best_effort_inputs(self, roles: Sequence[str]) -> list[str]:
@@ -369,7 +356,7 @@ class NodeLink:
     def _call_reset(self, deadline: float, alive: Callable[[], None] | None) -> None:
         from std_srvs.srv import Trigger
 
-        client = self.node.create_client(Trigger, self.address.topic("reset"))
+        client = self.node.create_client(Trigger, self.address.topic(RESET))
         try:
             self._wait(client.service_is_ready, deadline, alive, "the node's ~/reset service did not appear")
             response = self._result_of(client.call_async(Trigger.Request()), deadline, alive, "~/reset")
@@ -426,17 +413,17 @@ class NodeLink:
             found = {name: self._inbox.pop((name, stamp_ns), None) for name in REPLY_OUTPUTS}
             for key in [key for key in self._inbox if key[1] < stamp_ns]:
                 del self._inbox[key]
-        if found["quality"] is None:
+        if found[QUALITY] is None:
             return None
-        verdict = {kv.key: kv.value for kv in found["quality"].status[0].values}
-        return NodeReply(stamp_ns, verdict, found["correspondences"], found["pose"])
+        verdict = {kv.key: kv.value for kv in found[QUALITY].status[0].values}
+        return NodeReply(stamp_ns, verdict, found[CORRESPONDENCES], found[POSE])
 
     def _complete(self, stamp_ns: int) -> bool:
-        quality = self._inbox.get(("quality", stamp_ns))
-        if quality is None or ("correspondences", stamp_ns) not in self._inbox:
+        quality = self._inbox.get((QUALITY, stamp_ns))
+        if quality is None or (CORRESPONDENCES, stamp_ns) not in self._inbox:
             return False
         accepted = any(kv.key == "accepted" and kv.value == "True" for kv in quality.status[0].values)
-        return not accepted or ("pose", stamp_ns) in self._inbox
+        return not accepted or (POSE, stamp_ns) in self._inbox
 
     def close(self) -> None:
         """Stop spinning, destroy our node, shut our context down and finish the recording."""

@@ -27,6 +27,7 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from flat_ros.geometry.preprocess import finite_points
 from flat_ros.geometry.transforms import apply_transform, invert_transform, rotation_error_deg, translation_error
 
 #: A pair's correspondences pass the feature-matching test when more than this fraction are inliers.
@@ -83,15 +84,6 @@ def _transform(T: np.ndarray, name: str) -> np.ndarray:
     return arr
 
 
-def _points(points: np.ndarray, name: str) -> np.ndarray:
-    arr = np.asarray(points, dtype=np.float64)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"{name} must be an (N, 3) array, got shape {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{name} contains non-finite coordinates")
-    return arr
-
-
 def rre_deg(T_est: np.ndarray, T_gt: np.ndarray) -> float:
     """Relative rotation error in degrees."""
     return rotation_error_deg(_transform(T_est, "T_est")[:3, :3], _transform(T_gt, "T_gt")[:3, :3])
@@ -104,7 +96,7 @@ def rte(T_est: np.ndarray, T_gt: np.ndarray) -> float:
 
 def registration_rmse(T_est: np.ndarray, T_gt: np.ndarray, source: np.ndarray) -> float:
     """Mean over the source points of |T_est p - T_gt p| (GeoTransformer's 3DMatch "RMSE", see the module doc)."""
-    points = _points(source, "source")
+    points = finite_points(source, "source")
     if len(points) == 0:
         raise ValueError("registration_rmse needs at least one source point")
     moved_est = apply_transform(_transform(T_est, "T_est"), points)
@@ -114,7 +106,7 @@ def registration_rmse(T_est: np.ndarray, T_gt: np.ndarray, source: np.ndarray) -
 
 def correspondence_residuals(source: np.ndarray, target: np.ndarray, T_gt: np.ndarray) -> np.ndarray:
     """|T* p - q| for each correspondence (source[i], target[i])."""
-    src, tgt = _points(source, "correspondence source"), _points(target, "correspondence target")
+    src, tgt = finite_points(source, "correspondence source"), finite_points(target, "correspondence target")
     if src.shape != tgt.shape:
         raise ValueError(f"correspondence source and target must have the same shape, got {src.shape} and "
                          f"{tgt.shape}")

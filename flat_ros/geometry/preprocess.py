@@ -5,7 +5,7 @@ its coarser stages, so that stage 1 of the pyramid and the preprocessed input fo
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -18,6 +18,21 @@ def as_point_array(points: np.ndarray, name: str = "points") -> np.ndarray:
     if not np.issubdtype(array.dtype, np.number) or np.iscomplexobj(array):
         raise ValueError(f"{name} must hold real numbers, got dtype {array.dtype}")
     return array.astype(np.float64, copy=False)
+
+
+def finite_points(points: Any, name: str = "points") -> np.ndarray:
+    """:func:`as_point_array` that also rejects NaN / infinite coordinates and accepts a torch tensor.
+
+    A tensor (anything with ``detach``) is detached and moved to the CPU first, so learned outputs on any device
+    can be checked by the numpy code that consumes them, without this module importing torch.
+    """
+    detach = getattr(points, "detach", None)
+    if detach is not None:
+        points = detach().cpu().numpy()
+    array = as_point_array(points, name)
+    if not np.isfinite(array).all():
+        raise ValueError(f"{name} contains non-finite (NaN or infinite) coordinates")
+    return array
 
 
 def grid_subsample(points: np.ndarray, voxel_size: float) -> np.ndarray:

@@ -18,7 +18,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from flat_ros.matching import config_value
+from flat_ros.config import config_value
 from flat_ros.matching.sinkhorn import DustbinSinkhorn
 
 #: Squared distances below this are clamped before the square root, whose gradient is infinite at 0.

@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from flat_ros.matching import config_value
+from flat_ros.config import config_value
 from flat_ros.matching.coarse import unit_distance
 from flat_ros.matching.sinkhorn import DustbinSinkhorn
 

@@ -15,16 +15,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-
-def _as_points(points: torch.Tensor | np.ndarray, name: str) -> np.ndarray:
-    """A finite (N, 3) float64 numpy copy of ``points``, or a ValueError saying what is wrong."""
-    arr = points.detach().cpu().numpy() if isinstance(points, torch.Tensor) else np.asarray(points)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {arr.shape}")
-    arr = arr.astype(np.float64, copy=False)
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{name} contain NaN or infinite coordinates")
-    return arr
+from flat_ros.geometry.preprocess import finite_points
 
 
 def group_points(fine_points: torch.Tensor | np.ndarray, superpoints: torch.Tensor | np.ndarray,
@@ -33,8 +24,8 @@ def group_points(fine_points: torch.Tensor | np.ndarray, superpoints: torch.Tens
 
     Returned as int64 / bool tensors on the device of ``superpoints`` when it is a tensor, else on the CPU.
     """
-    fine = _as_points(fine_points, "fine_points")
-    nodes = _as_points(superpoints, "superpoints")
+    fine = finite_points(fine_points, "fine_points")
+    nodes = finite_points(superpoints, "superpoints")
     if num_points_in_patch < 1:
         raise ValueError(f"num_points_in_patch must be >= 1, got {num_points_in_patch}")
     if nodes.shape[0] == 0:

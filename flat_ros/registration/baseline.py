@@ -31,7 +31,11 @@ class FpfhRansacRegistrar:
         self.seed = int(seed)
         self.device = "cpu"
 
-    def _features(self, points: np.ndarray) -> tuple[o3d.geometry.PointCloud, o3d.pipelines.registration.Feature]:
+    def features(self, points: np.ndarray) -> tuple[o3d.geometry.PointCloud, o3d.pipelines.registration.Feature]:
+        """The voxel-down-sampled cloud (with normals) and its FPFH features, as ``register`` matches them.
+
+        Public so that benchmarks can time the feature stage exactly as the baseline runs it.
+        """
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(self.voxel_size)
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * self.voxel_size, max_nn=30))
         fpfh = o3reg.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * self.voxel_size,
@@ -53,8 +57,8 @@ class FpfhRansacRegistrar:
             if kind:
                 return RegistrationResult.failed(f"{label} cloud is degenerate ({kind})", self.name,
                                                  num_source_points=len(src), num_target_points=len(tgt))
-        src_pcd, src_f = self._features(src)
-        tgt_pcd, tgt_f = self._features(tgt)
+        src_pcd, src_f = self.features(src)
+        tgt_pcd, tgt_f = self.features(tgt)
         timings["features"] = time.perf_counter() - start
         start = time.perf_counter()
         o3d.utility.random.seed(self.seed)

@@ -12,23 +12,13 @@ import numpy as np
 import open3d as o3d
 import torch
 
+from flat_ros.geometry.preprocess import finite_points
 from flat_ros.registration.procrustes import weighted_procrustes
 
 o3reg = o3d.pipelines.registration
 
 #: Edge-length ratio tolerated between the source and target triangles of a sample (open3d's usual 0.9).
 EDGE_LENGTH_RATIO = 0.9
-
-
-def _as_correspondence_points(points: np.ndarray | torch.Tensor, name: str) -> np.ndarray:
-    """Finite (n, 3) float64 numpy array or a ValueError."""
-    arr = points.detach().cpu().numpy() if isinstance(points, torch.Tensor) else np.asarray(points)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (n, 3), got {arr.shape}")
-    arr = arr.astype(np.float64)
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{name} contain NaN or infinite coordinates")
-    return arr
 
 
 def ransac_correspondences(source: np.ndarray | torch.Tensor, target: np.ndarray | torch.Tensor,
@@ -41,8 +31,8 @@ def ransac_correspondences(source: np.ndarray | torch.Tensor, target: np.ndarray
     may differ between runs; the least-squares refit on the inliers makes the returned estimate repeatable in
     practice (same inlier set, same transform).
     """
-    src = _as_correspondence_points(source, "source")
-    tgt = _as_correspondence_points(target, "target")
+    src = finite_points(source, "source")
+    tgt = finite_points(target, "target")
     if src.shape != tgt.shape:
         raise ValueError(f"source and target must have the same shape, got {src.shape} and {tgt.shape}")
     if src.shape[0] < 3:

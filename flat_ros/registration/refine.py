@@ -29,9 +29,9 @@ from kiss_icp.mapping import VoxelHashMap
 from kiss_icp.registration import Registration
 from scipy.spatial import cKDTree
 
+from flat_ros.config import config_value
 from flat_ros.geometry.transforms import (apply_transform, invert_transform, is_rigid, rotation_error_deg,
                                           translation_error)
-from flat_ros.matching import config_value
 from flat_ros.registration.result import COVARIANCE_CAP, COVARIANCE_FLOOR, RefinementInfo
 from flat_ros.registration.validation import clean_cloud
 

@@ -18,12 +18,9 @@ from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 from flat_ros.geometry.transforms import apply_transform
-from flat_ros.io.pointcloud2 import create_cloud, create_xyz_cloud
+from flat_ros.io import correspondence_cloud as correspondence_layout
+from flat_ros.io.pointcloud2 import create_xyz_cloud
 from flat_ros.registration.result import RegistrationResult
-
-#: Fields of ~/correspondences: x, y, z is the target point (target frame, the header's, so RViz draws it),
-#: source_x/y/z the matched source point in the source cloud's own frame, score the match score, inlier 0/1.
-CORRESPONDENCE_FIELDS = ("x", "y", "z", "source_x", "source_y", "source_z", "score", "inlier")
 
 
 def to_time(stamp_ns: int) -> Time:
@@ -85,15 +82,9 @@ def matrix_from_pose(msg: Pose) -> np.ndarray:
 
 
 def correspondence_cloud(result: RegistrationResult, stamp_ns: int, target_frame: str) -> PointCloud2:
-    """One point per correspondence with the fields of :data:`CORRESPONDENCE_FIELDS`, in the target frame."""
-    corr = result.correspondences
-    src = np.asarray(corr.source, dtype=np.float32).reshape(-1, 3)
-    tgt = np.asarray(corr.target, dtype=np.float32).reshape(-1, 3)
-    columns = {"x": tgt[:, 0], "y": tgt[:, 1], "z": tgt[:, 2],
-               "source_x": src[:, 0], "source_y": src[:, 1], "source_z": src[:, 2],
-               "score": np.asarray(corr.scores, dtype=np.float32).reshape(-1),
-               "inlier": np.asarray(result.inlier_mask, dtype=np.uint8).reshape(-1)}
-    return create_cloud(columns, frame_id=target_frame, stamp=int(stamp_ns))
+    """One point per correspondence (fields :data:`flat_ros.interface.CORRESPONDENCE_FIELDS`), in the target frame."""
+    return correspondence_layout.correspondence_cloud(result.correspondences, result.inlier_mask,
+                                                      frame_id=target_frame, stamp=int(stamp_ns))
 
 
 def aligned_cloud(points: np.ndarray, T: np.ndarray, stamp_ns: int, target_frame: str) -> PointCloud2:

@@ -31,7 +31,7 @@ from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
-from flat_ros import pairing
+from flat_ros import interface, pairing
 from flat_ros.io.pointcloud2 import XYZ, point_dtype, read_xyz
 from flat_ros.pairing import Job, PairingEngine, StampedCloud, admit_points
 from flat_ros.quality import QualityReport, VerdictTally, assess, publishable_covariance
@@ -39,7 +39,6 @@ from flat_ros.registration.factory import build_registrar
 from flat_ros.registration.result import Registrar, RegistrationResult
 from flat_ros.ros import messages, parameters
 
-NODE_NAME = "flat_registration_node"
 LOG_THROTTLE_S = 10.0
 HARDWARE_ID = "flat_ros"
 OUT_OF_MEMORY = "out_of_memory"
@@ -148,7 +147,8 @@ class RegistrationNode(Node):
     ``registrar`` replaces the one the parameters would build (for embedding the node in tests or tools).
     """
 
-    def __init__(self, node_name: str = NODE_NAME, *, registrar: Registrar | None = None, **node_kwargs: Any) -> None:
+    def __init__(self, node_name: str = interface.NODE_NAME, *, registrar: Registrar | None = None,
+                 **node_kwargs: Any) -> None:
         super().__init__(node_name, **node_kwargs)
         self._values = parameters.declare(self)
         self._thresholds = parameters.thresholds(self._values)
@@ -181,7 +181,7 @@ class RegistrationNode(Node):
         self._make_outputs(mode)
         self._wake = self.create_guard_condition(self._work, callback_group=self._inference_group)
         self.create_service(SetBool, "~/enable", self._on_enable, callback_group=self._control_group)
-        self.create_service(Trigger, "~/reset", self._on_reset, callback_group=self._control_group)
+        self.create_service(Trigger, f"~/{interface.RESET}", self._on_reset, callback_group=self._control_group)
         self._diag_timer = self.create_timer(float(self._values["diagnostics_period"]), self._publish_diagnostics,
                                              callback_group=self._control_group)
         self.add_on_set_parameters_callback(self._check_parameters)
@@ -215,15 +215,16 @@ class RegistrationNode(Node):
             return self.create_publisher(msg_type, topic, 10, event_callbacks=events,
                                          qos_overriding_options=QoSOverridingOptions.with_default_policies())
 
-        self.pub_pose = publisher(PoseStamped, "~/pose")
-        self.pub_pose_cov = publisher(PoseWithCovarianceStamped, "~/pose_with_covariance")
-        self.pub_transform = publisher(TransformStamped, "~/transform")
-        self.pub_correspondences = publisher(PointCloud2, "~/correspondences")
-        self.pub_aligned = publisher(PointCloud2, "~/aligned")
-        self.pub_markers = publisher(MarkerArray, "~/markers")
-        self.pub_quality = publisher(DiagnosticArray, "~/quality")
-        self.pub_accumulated = publisher(PoseStamped, "~/accumulated_pose") if mode == "sequential" else None
-        self.pub_diagnostics = publisher(DiagnosticArray, "/diagnostics")
+        self.pub_pose = publisher(PoseStamped, f"~/{interface.POSE}")
+        self.pub_pose_cov = publisher(PoseWithCovarianceStamped, f"~/{interface.POSE_WITH_COVARIANCE}")
+        self.pub_transform = publisher(TransformStamped, f"~/{interface.TRANSFORM}")
+        self.pub_correspondences = publisher(PointCloud2, f"~/{interface.CORRESPONDENCES}")
+        self.pub_aligned = publisher(PointCloud2, f"~/{interface.ALIGNED}")
+        self.pub_markers = publisher(MarkerArray, f"~/{interface.MARKERS}")
+        self.pub_quality = publisher(DiagnosticArray, f"~/{interface.QUALITY}")
+        self.pub_accumulated = (publisher(PoseStamped, f"~/{interface.ACCUMULATED_POSE}") if mode == "sequential"
+                                else None)
+        self.pub_diagnostics = publisher(DiagnosticArray, interface.DIAGNOSTICS_TOPIC)
 
     def _make_tf_broadcaster(self) -> Any:
         if not self._values["publish_tf"]:

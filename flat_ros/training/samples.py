@@ -58,8 +58,9 @@ class PreparedPairs(Dataset):
         pyramids = [build_pyramid(points, float(pre["voxel_size"]), int(pre["num_stages"]),
                                   float(pre["radius_factor"]), list(pre["neighbor_limits"]))
                     for points in (source, target)]
-        return {"source": pyramids[0], "target": pyramids[1], "T_target_source": torch.as_tensor(T, dtype=torch.float32),
-                "index": int(index), "id": str(pair.get("id", index)), "category": str(pair["category"])}
+        return {"source": pyramids[0], "target": pyramids[1],
+                "T_target_source": torch.as_tensor(T, dtype=torch.float32), "index": int(index),
+                "id": str(pair.get("id", index)), "category": str(pair["category"])}
 
 
 def _simulator(kind: str, start: int, overlap_range: tuple[float, float]) -> Callable[[int], RawPair]:

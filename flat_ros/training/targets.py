@@ -20,6 +20,7 @@ from scipy import sparse
 from scipy.spatial import cKDTree
 
 from flat_ros.evaluation.metrics import GT_RIGIDITY_TOLERANCE
+from flat_ros.geometry.preprocess import finite_points
 from flat_ros.geometry.transforms import apply_transform, is_rigid
 
 ArrayLike = np.ndarray | torch.Tensor
@@ -34,17 +35,6 @@ class OverlapTargets:
     superpoint_q: torch.Tensor    # (Ms,) bool: patch j overlaps some patch of P
     fine_p: torch.Tensor          # (Nf,) bool: fine point of P has a partner in Q within r_p
     fine_q: torch.Tensor          # (Mf,) bool: fine point of Q has a partner in P within r_p
-
-
-def _points(points: ArrayLike, name: str) -> np.ndarray:
-    """A finite (N, 3) float64 numpy copy of ``points`` or a ValueError naming the problem."""
-    arr = points.detach().cpu().numpy() if isinstance(points, torch.Tensor) else np.asarray(points)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"{name} must be an (N, 3) array, got shape {arr.shape}")
-    arr = arr.astype(np.float64)
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{name} contains non-finite coordinates")
-    return arr
 
 
 def _transform(T: ArrayLike) -> np.ndarray:
@@ -127,7 +117,7 @@ def point_overlap_targets(points_p: ArrayLike, points_q: ArrayLike, T: ArrayLike
                           positive_radius: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-point ground-truth overlap: (N,) and (M,) bool, True where a partner in the other cloud is < r_p away."""
     radius = _radius(positive_radius)
-    p, q = _points(points_p, "points_p"), _points(points_q, "points_q")
+    p, q = finite_points(points_p, "points_p"), finite_points(points_q, "points_q")
     close_p, close_q = _close_pairs(apply_transform(_transform(T), p), q, radius)
     return _flags(close_p, len(p), points_p), _flags(close_q, len(q), points_q)
 
@@ -145,7 +135,7 @@ def overlap_targets(fine_p: ArrayLike, fine_q: ArrayLike, patch_idx_p: ArrayLike
     """All targets of a pair from one KD-tree search: r_ij, superpoint overlap (rows / columns of r with r > 0,
     since a close pair is close from either side) and the per-point fine overlap."""
     radius = _radius(positive_radius)
-    points_p, points_q = _points(fine_p, "fine_p"), _points(fine_q, "fine_q")
+    points_p, points_q = finite_points(fine_p, "fine_p"), finite_points(fine_q, "fine_q")
     patches_p = _memberships(patch_idx_p, mask_p, len(points_p), "patch_idx_p")
     patches_q = _memberships(patch_idx_q, mask_q, len(points_q), "patch_idx_q")
     close_p, close_q = _close_pairs(apply_transform(_transform(T), points_p), points_q, radius)

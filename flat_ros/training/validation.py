@@ -44,4 +44,3 @@ def validate(model: FLAT, cfg: dict[str, Any], samples: Sequence[dict[str, Any]]
             "registration_recall": float(np.mean([r["success"] for r in rows])),
             "median_rre": float(np.median([r["rre"] for r in rows])),
             "median_rte": float(np.median([r["rte"] for r in rows]))}
-
