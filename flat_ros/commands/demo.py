@@ -2,7 +2,9 @@
 
 1. Builds a small drive bag around a street loop with ground truth (or reuses it from ``--out``);
 2. starts two ``flat_registration_node`` processes from the console entry point with the shipped parameters, on a
-   private ROS_DOMAIN_ID: one in ``sequential`` mode (odometry), one in ``pair`` mode (loop-closure checks);
+   private ROS_DOMAIN_ID, both in ``pair`` mode: one for the odometry (each scan against the previous one), one
+   for the loop-closure checks. (``sequential`` mode keeps its keyframe after a rejected scan, as a robot should,
+   so its pairs depend on the verdicts: a replay that scores fixed pairs needs ``pair`` mode.)
 3. replays the bag through them over DDS with bag-play: every scan to the odometry node, the loop candidates (scans
    that revisit an earlier place) to the pair node; prints one line per result;
 4. prints the summary against the ground truth and leaves, under ``--out``/latest, the node output bags, the
@@ -89,18 +91,15 @@ def _results_dir(out: Path) -> Path:
     return results
 
 
-def _node_parameters(args: argparse.Namespace, refinement: str, mode: str) -> dict[str, Any]:
-    """Parameters of one demo node on top of config/flat_node.yaml: method, preset, sim time, reliable inputs."""
-    roles = ("source",) if mode == "sequential" else ("target", "source")
-    name = "odometry" if mode == "sequential" else "loops"
-    parameters: dict[str, Any] = {"mode": mode, "method": args.method, "preset": PRESET, "refinement": refinement,
+def _node_parameters(args: argparse.Namespace, refinement: str, name: str) -> dict[str, Any]:
+    """Parameters of one demo node on top of config/flat_node.yaml: pair mode, method, preset, sim time, reliable
+    inputs."""
+    parameters: dict[str, Any] = {"mode": "pair", "method": args.method, "preset": PRESET, "refinement": refinement,
                                   "device": args.device, "use_sim_time": True,
                                   **{f"qos_overrides.{NAMESPACE}/{name}/{role}.subscription.reliability": "reliable"
-                                     for role in roles}}
+                                     for role in ("target", "source")}}
     if args.weights:
         parameters["weights"] = str(Path(args.weights).resolve())
-    if mode == "sequential":
-        parameters.update(keyframe_distance=0.0, keyframe_angle_deg=0.0, keyframe_count=0)
     return parameters
 
 
@@ -124,15 +123,15 @@ def run(args: argparse.Namespace) -> int:
     protocol = protocol_for_preset(PRESET)
     domain = args.domain_id if args.domain_id is not None else 101 + os.getpid() % 100
     odometry_dir, loops_dir = results / "odometry", results / "loops"
-    nodes = {mode: NodeProcess(NodeAddress(NAMESPACE, name), _node_parameters(args, refinement, mode), domain,
+    nodes = {name: NodeProcess(NodeAddress(NAMESPACE, name), _node_parameters(args, refinement, name), domain,
                                results / f"{name}_node.log")
-             for mode, name in (("sequential", "odometry"), ("pair", "loops"))}
+             for name in ("odometry", "loops")}
     try:
         for node in nodes.values():
             print(f"started (ROS_DOMAIN_ID={domain}): {node.command_line}")
 
-        def options(mode: str) -> PlayOptions:
-            return PlayOptions(nodes[mode].address, domain, args.timeout, discovery_timeout_s=180.0)
+        def options(name: str) -> PlayOptions:
+            return PlayOptions(nodes[name].address, domain, args.timeout, discovery_timeout_s=180.0)
 
         def odometry(registrar: NodeRegistrar) -> dict[str, Any]:
             return evaluate_bag(inputs, odometry_pairs, registrar, protocol, odometry_dir, OVERLAP_RADIUS,
@@ -142,10 +141,10 @@ def run(args: argparse.Namespace) -> int:
             return check_loops(inputs, loop_pairs, registrar, protocol, AcceptancePolicy(), loops_dir,
                                OVERLAP_RADIUS, progress=False)
 
-        odometry_summary, _ = play(inputs, odometry_pairs, options("sequential"), odometry_dir, odometry,
-                                   nodes["sequential"].check_alive,
+        odometry_summary, _ = play(inputs, odometry_pairs, options("odometry"), odometry_dir, odometry,
+                                   nodes["odometry"].check_alive,
                                    ResultPrinter("odometry", inputs, len(odometry_pairs)))
-        loop_summary, _ = play(inputs, loop_pairs, options("pair"), loops_dir, loops, nodes["pair"].check_alive,
+        loop_summary, _ = play(inputs, loop_pairs, options("loops"), loops_dir, loops, nodes["loops"].check_alive,
                                ResultPrinter("loop", inputs, len(loop_pairs)))
     finally:
         for node in nodes.values():
@@ -153,9 +152,9 @@ def run(args: argparse.Namespace) -> int:
     plot_demo(inputs, json.loads((odometry_dir / "pairs.json").read_text(encoding="utf-8")),
               json.loads((loops_dir / "decisions.json").read_text(encoding="utf-8")),
               f"{args.method} through flat_registration_node: odometry and loop closures", results / "demo.png")
-    print("\n== odometry (sequential node) against ground truth ==")
+    print("\n== odometry (consecutive scans through the node) against ground truth ==")
     print(format_summary(odometry_summary))
-    print("== loop closures (pair node) against ground truth ==")
+    print("== loop closures (through the node) against ground truth ==")
     print(format_loop_summary(loop_summary))
     print(f"node output bags: {odometry_dir / 'node_bag'}, {loops_dir / 'node_bag'}")
     print(f"plot: {results / 'demo.png'}; done in {time.perf_counter() - started:.0f} s")

@@ -174,7 +174,7 @@ def chained_poses(start: np.ndarray, records: Sequence[dict[str, Any]]) -> np.nd
 
 def plot_demo(inputs: EvalInputs, odometry: Sequence[dict[str, Any]], loops: Sequence[dict[str, Any]],
               title: str, path: Path) -> None:
-    """Top view: ground truth, the node's odometry chained from its sequential poses, and every loop candidate
+    """Top view: ground truth, the node's odometry chained from its consecutive-scan poses, and every loop candidate
     (green: closed correctly, red: accepted but wrong, grey: rejected)."""
     if inputs.source_poses is None:
         raise ValueError("the demo plot needs ground truth")
@@ -184,7 +184,7 @@ def plot_demo(inputs: EvalInputs, odometry: Sequence[dict[str, Any]], loops: Seq
     figure = Figure(figsize=(7, 7))
     axes = figure.subplots()
     axes.plot(truth[:, 0], truth[:, 1], "-", color="black", lw=1.5, label="ground truth")
-    axes.plot(estimate[:, 0], estimate[:, 1], "--", color="tab:blue", lw=1.5, label="node odometry (sequential)")
+    axes.plot(estimate[:, 0], estimate[:, 1], "--", color="tab:blue", lw=1.5, label="node odometry (chained)")
     colours = {"closed": "tab:green", "wrong": "tab:red", "rejected": "tab:gray"}
     for decision in loops:
         outcome = ("closed" if decision["true_positive"] else "wrong") if decision["accepted"] else "rejected"
