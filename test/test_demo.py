@@ -39,8 +39,8 @@ def test_demo_with_the_baseline(tmp_path, capsys):
     with BagReader(latest / "odometry" / "node_bag") as recording:
         skipped: list = []
         poses = list(recording.messages(["/flat_demo/odometry/pose"], skipped))
-        accumulated = list(recording.messages(["/flat_demo/odometry/accumulated_pose"], skipped))
-    assert len(poses) == len(accumulated) == odometry["registered"] and not skipped
+        verdicts = list(recording.messages(["/flat_demo/odometry/quality"], skipped))
+    assert len(poses) == odometry["registered"] and len(verdicts) == odometry["pairs"] and not skipped
     assert (latest / "demo.png").read_bytes()[:8] == PNG_MAGIC
     for log in ("odometry_node.log", "loops_node.log"):
         assert "method=fpfh_ransac" in (latest / log).read_text()
