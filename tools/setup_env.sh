@@ -25,14 +25,18 @@ if [ ! -x "$VENV/bin/python" ]; then
   echo "[setup] creating virtual environment $VENV"
   "$PYTHON" -m venv "$VENV"
 fi
+# pip on this kind of machine warns about every mirror folder it skips; keep its real messages only.
+pip_install() {
+  "$VENV/bin/python" -m pip install -q "$@" 2>&1 | { grep -v "is ignored: it is neither a file nor a directory" || true; }
+}
 STAMP="$VENV/.flat_ros_requirements"
 WANT=$(cat requirements.txt requirements-dev.txt setup.py | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$STAMP" 2>/dev/null)" != "$WANT" ]; then
   echo "[setup] installing pinned requirements into $VENV (first run takes a few minutes)"
-  "$VENV/bin/python" -m pip install -q --upgrade pip setuptools wheel
+  pip_install --upgrade pip setuptools wheel
   # torch first and pinned, so that no other package can pull a CUDA build.
-  "$VENV/bin/python" -m pip install -q "torch==2.13.0"
-  "$VENV/bin/python" -m pip install -q -r requirements.txt -r requirements-dev.txt
-  "$VENV/bin/python" -m pip install -q --no-deps -e .
+  pip_install "torch==2.13.0"
+  pip_install -r requirements.txt -r requirements-dev.txt
+  pip_install --no-deps -e .
   echo "$WANT" > "$STAMP"
 fi
