@@ -143,6 +143,8 @@ def test_exact_resume(tmp_path: Path) -> None:
     straight.fit()
     first = Trainer(cfg, device="cpu", output_dir=str(tmp_path / "split"), max_steps=1, quiet=True)
     assert first.fit()["steps"] == 1
+    with open(tmp_path / "split" / "train_metrics.csv", "a", encoding="utf-8") as handle:
+        handle.write("7," + ",".join(["0"] * 8) + "\n")  # a row logged after the checkpoint, before a crash
     resumed = Trainer(cfg, device="cpu", output_dir=str(tmp_path / "split"), resume=True, quiet=True)
     assert resumed.step == 1
     assert resumed.fit()["steps"] == 2

@@ -117,6 +117,22 @@ class Trainer:
         self.best_recall = float(state["best_recall"])
         self.wall_seconds = float(state["wall_seconds"])
         torch.set_rng_state(state["torch_rng"].cpu())
+        if self.ctx.is_main:
+            self._truncate_logs()
+
+    def _truncate_logs(self) -> None:
+        """Drop metric rows logged after the restored step (written before a crash), so a resumed run's CSVs
+        hold each step once."""
+        for kind in ("train", "val"):
+            path = self.output_dir / f"{kind}_metrics.csv"
+            if not path.is_file():
+                continue
+            with open(path, newline="", encoding="utf-8") as handle:
+                rows = list(csv.reader(handle))
+            kept = rows[:1] + [row for row in rows[1:] if row and int(row[0]) <= self.step]
+            if len(kept) != len(rows):
+                with open(path, "w", newline="", encoding="utf-8") as handle:
+                    csv.writer(handle).writerows(kept)
 
     def save_checkpoint(self) -> None:
         """Write the resumable state and the current weights (rank 0 only; atomic replace)."""
