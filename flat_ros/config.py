@@ -16,12 +16,14 @@ REQUIRED_SECTIONS = ("preprocessing", "backbone", "transformer", "cross_geometry
 
 
 def config_dirs() -> list[Path]:
-    """Where presets are looked up, in order: $FLAT_ROS_CONFIG_DIR, the source checkout, the installed share dir."""
+    """Where presets are looked up, in order: $FLAT_ROS_CONFIG_DIR, the source checkout, the share dirs of the
+    ament prefixes (a colcon install), the interpreter prefix's share dir (a pip install)."""
     dirs = []
     if os.environ.get("FLAT_ROS_CONFIG_DIR"):
         dirs.append(Path(os.environ["FLAT_ROS_CONFIG_DIR"]))
     dirs.append(PACKAGE_DIR.parent / "config")
-    dirs.append(Path(sys.prefix) / "share" / "flat_ros" / "config")
+    prefixes = [p for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p] + [sys.prefix]
+    dirs.extend(Path(prefix) / "share" / "flat_ros" / "config" for prefix in prefixes)
     return dirs
 
 
