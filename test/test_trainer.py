@@ -127,6 +127,21 @@ def test_checkpoints_load_into_the_model_and_the_registrar(tiny_run: Run) -> Non
     assert result.T_target_source.shape == (4, 4) and np.isfinite(result.T_target_source).all()
 
 
+def test_init_weights_starts_from_a_weights_file(tiny_run: Run, tmp_path: Path) -> None:
+    """--init-weights loads a weights file into the model before training (fresh optimiser, step 0)."""
+    _, out = tiny_run
+    trainer = Trainer(_tiny(), device="cpu", output_dir=str(tmp_path / "finetune"), quiet=True,
+                      init_weights=out / LAST_WEIGHTS)
+    fresh = Trainer(_tiny(), device="cpu", output_dir=str(tmp_path / "fresh"), quiet=True)
+    state = torch.load(out / STATE_FILE, weights_only=True)
+    assert trainer.step == 0
+    changed = 0
+    for name, tensor in trainer.model.state_dict().items():
+        assert torch.equal(tensor, state["model"][f"model.{name}"]), name
+        changed += not torch.equal(tensor, fresh.model.state_dict()[name])
+    assert changed > 0
+
+
 def _final_state(trainer: Trainer) -> dict[str, Any]:
     return {"step": trainer.step, "lr": trainer.optimizer.param_groups[0]["lr"],
             "model": {k: v.clone() for k, v in trainer.objective.state_dict().items()},

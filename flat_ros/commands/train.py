@@ -16,6 +16,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="output directory (default: the config's output_dir)")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/last_state.pt when present")
+    parser.add_argument("--init-weights", default=None,
+                        help="start from these weights (fresh optimiser), e.g. flat_ros/weights/indoor.safetensors")
     parser.add_argument("--max-steps", type=int, default=None, help="stop after this many steps in total")
     parser.add_argument("--epochs", type=int, default=None, help="override optim.epochs")
     parser.add_argument("--steps-per-epoch", type=int, default=None, help="override optim.steps_per_epoch")
@@ -32,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     if args.steps_per_epoch is not None:
         train_cfg["optim"]["steps_per_epoch"] = args.steps_per_epoch
     trainer = Trainer(train_cfg, device=args.device, output_dir=args.out, resume=args.resume,
-                      max_steps=args.max_steps)
+                      max_steps=args.max_steps, init_weights=args.init_weights)
     summary = trainer.fit()
     if trainer.ctx.is_main:
         print(json.dumps(summary))

@@ -21,7 +21,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from flat_ros.config import load_config
-from flat_ros.model.checkpoint import save_weights
+from flat_ros.model.checkpoint import load_weights, save_weights
 from flat_ros.model.flat import FLAT
 from flat_ros.registration.flat_registrar import select_device
 from flat_ros.training.distributed import DistContext, init_distributed, shutdown_distributed
@@ -40,7 +40,8 @@ class Trainer:
     """Owns the model, optimiser and data stream of one training run (one process of a torchrun job)."""
 
     def __init__(self, train_cfg: dict[str, Any], device: str = "auto", output_dir: str | None = None,
-                 resume: bool = False, max_steps: int | None = None, quiet: bool = False) -> None:
+                 resume: bool = False, max_steps: int | None = None, quiet: bool = False,
+                 init_weights: str | Path | None = None) -> None:
         self.train_cfg = train_cfg
         self.cfg = load_config(train_cfg["preset"], train_cfg.get("overrides"))  # optional preset overrides
         self.ctx: DistContext = init_distributed(select_device(device))
@@ -68,6 +69,9 @@ class Trainer:
         self.step = 0
         self.best_recall = -1.0
         self.wall_seconds = 0.0
+        if init_weights is not None:
+            # Fine-tuning / continuing from a weights file (e.g. the shipped ones): weights only, a fresh optimiser.
+            load_weights(init_weights, self.model, self.cfg)
         if resume:
             self._resume(self.output_dir / STATE_FILE)
         self.train_data = build_pair_dataset(self.cfg, train_cfg, split="train")
