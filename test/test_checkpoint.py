@@ -25,13 +25,7 @@ OVERRIDES = {"preprocessing": {"max_points": 600}, "weights": None}
 PROVENANCE = {"run": "test_checkpoint", "steps": 0}
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Run on one torch thread (the test machine is shared) and restore the setting afterwards."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 
 @pytest.fixture(scope="module")

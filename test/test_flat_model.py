@@ -27,13 +27,7 @@ PAIR_SEED, OVERLAP_RANGE = 5, (0.5, 0.9)
 OVERFIT_STEPS, OVERFIT_LR = 50, 1e-3
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Run on one torch thread (the test machine is shared) and restore the setting afterwards."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 
 def prepared_sample(max_points: int) -> tuple[dict[str, Any], dict[str, Any]]:

@@ -34,13 +34,7 @@ STAGES = ("preprocessing", "encoder", "transformer", "decoder", "matching", "est
 MEMORY_LIMIT_BYTES = 1.5 * 2 ** 30
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Run on one torch thread (the test machine is shared) and restore the setting afterwards."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 
 def small_registrar(refine: str = "none", overrides: dict[str, Any] | None = None) -> FlatRegistrar:
