@@ -20,6 +20,7 @@ from flat_ros.geometry.pyramid import Pyramid, build_pyramid
 from flat_ros.model.checkpoint import FORMAT, CheckpointError, load_weights, read_metadata, save_weights
 from flat_ros.model.flat import FLAT
 from flat_ros.registration.flat_registrar import UNTRAINED_WARNING, FlatRegistrar
+from synthetic_clouds import room
 
 OVERRIDES = {"preprocessing": {"max_points": 600}, "weights": None}
 PROVENANCE = {"run": "test_checkpoint", "steps": 0}
@@ -45,15 +46,6 @@ def saved(tmp_path_factory, cfg) -> tuple[Path, FLAT]:
     path = tmp_path_factory.mktemp("weights") / "flat.safetensors"
     save_weights(path, model, cfg, PROVENANCE)
     return path, model
-
-
-def room(rng: np.random.Generator, n: int) -> np.ndarray:
-    """n points on the floor and two walls of a 4 x 3 x 2.5 m room."""
-    u = rng.uniform(size=(n, 2))
-    face = rng.integers(0, 3, size=n)
-    return np.where((face == 0)[:, None], np.c_[u[:, 0] * 4.0, u[:, 1] * 3.0, np.zeros(n)],
-                    np.where((face == 1)[:, None], np.c_[u[:, 0] * 4.0, np.zeros(n), u[:, 1] * 2.5],
-                             np.c_[np.zeros(n), u[:, 0] * 3.0, u[:, 1] * 2.5]))
 
 
 def pyramid_of(points: np.ndarray, cfg: dict[str, Any]) -> Pyramid:

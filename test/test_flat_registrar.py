@@ -25,6 +25,7 @@ from flat_ros.geometry.transforms import is_rigid
 from flat_ros.model.flat import FLAT
 from flat_ros.registration.flat_registrar import MAX_SUPERPOINTS, UNTRAINED_WARNING, FlatRegistrar
 from flat_ros.registration.result import COVARIANCE_CAP, COVARIANCE_FLOOR, RegistrationResult
+from synthetic_clouds import room
 
 #: Small clouds keep every registration in this file below a few seconds of one CPU thread.
 SMALL = {"preprocessing": {"max_points": 800}, "weights": None}
@@ -52,15 +53,6 @@ def registrar() -> FlatRegistrar:
 def sim_pair():
     """A simulated indoor pair (fused RGB-D fragments, 50-90 % overlap) with its ground truth."""
     return simulate_pair("indoor", 5, (0.5, 0.9))
-
-
-def room(rng: np.random.Generator, n: int) -> np.ndarray:
-    """n points on the floor and two walls of a 4 x 3 x 2.5 m room: well spread, neither plane nor line."""
-    u = rng.uniform(size=(n, 2))
-    face = rng.integers(0, 3, size=n)
-    return np.where((face == 0)[:, None], np.c_[u[:, 0] * 4.0, u[:, 1] * 3.0, np.zeros(n)],
-                    np.where((face == 1)[:, None], np.c_[u[:, 0] * 4.0, np.zeros(n), u[:, 1] * 2.5],
-                             np.c_[np.zeros(n), u[:, 0] * 3.0, u[:, 1] * 2.5]))
 
 
 def assert_valid(result: RegistrationResult) -> None:

@@ -1,0 +1,13 @@
+"""Small hand-made clouds shared by the registrar and checkpoint tests."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def room(rng: np.random.Generator, n: int) -> np.ndarray:
+    """n points on the floor and two walls of a 4 x 3 x 2.5 m room: well spread, neither plane nor line."""
+    u = rng.uniform(size=(n, 2))
+    face = rng.integers(0, 3, size=n)
+    return np.where((face == 0)[:, None], np.c_[u[:, 0] * 4.0, u[:, 1] * 3.0, np.zeros(n)],
+                    np.where((face == 1)[:, None], np.c_[u[:, 0] * 4.0, np.zeros(n), u[:, 1] * 2.5],
+                             np.c_[np.zeros(n), u[:, 0] * 3.0, u[:, 1] * 2.5]))
