@@ -87,7 +87,14 @@ def preprocess_cloud(points: np.ndarray, voxel_size: float, max_points: int | No
         distance = np.linalg.norm(array, axis=1)
         array = array[(distance >= low) & (distance <= high)]
     array = grid_subsample(array, voxel_size)
-    if max_points is not None and len(array) > max_points:
-        keep = np.random.default_rng(seed).choice(len(array), size=int(max_points), replace=False)
-        array = array[np.sort(keep)]
+    if max_points is not None:
+        array = cap_points(array, int(max_points), seed)
     return array.astype(np.float32)
+
+
+def cap_points(points: np.ndarray, max_points: int, seed: int = 0) -> np.ndarray:
+    """At most ``max_points`` rows: a random subset drawn with ``seed``, kept in their original order."""
+    if len(points) <= max_points:
+        return points
+    keep = np.random.default_rng(seed).choice(len(points), size=int(max_points), replace=False)
+    return points[np.sort(keep)]

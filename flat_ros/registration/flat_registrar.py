@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from flat_ros.config import load_config, resolve_weights
-from flat_ros.geometry.preprocess import preprocess_cloud
+from flat_ros.geometry.preprocess import cap_points, preprocess_cloud
 from flat_ros.geometry.pyramid import Pyramid, build_pyramid
 from flat_ros.model.checkpoint import load_weights
 from flat_ros.model.flat import FLAT
@@ -99,7 +99,7 @@ class FlatRegistrar:
         cap = pre.get("max_points")
         if cap and cloud.shape[0] > int(cap):
             warnings.append(f"{name} cloud has {cloud.shape[0]} points after voxelisation; capped at {cap}")
-            cloud = preprocess_cloud(cloud, float(pre["voxel_size"]), int(cap), None, seed=self.seed)
+            cloud = cap_points(cloud, int(cap), seed=self.seed)
         if cloud.shape[0] < int(pre["min_points"]):
             raise InvalidCloudError("too_few_points", f"{name} cloud has {cloud.shape[0]} points after "
                                     f"voxelisation at {pre['voxel_size']} m, at least {pre['min_points']} needed")
