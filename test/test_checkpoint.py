@@ -12,7 +12,8 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from safetensors.torch import save_file
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
 
 from flat_ros.config import load_config
 from flat_ros.geometry.preprocess import preprocess_cloud
@@ -149,6 +150,25 @@ def test_file_from_a_different_architecture(tmp_path, cfg):
     save_weights(path, seeded_model(other_cfg, 0), other_cfg)
     assert read_metadata(path)["architecture"]["transformer"]["hidden_dim"] == 64
     assert_refused(path, cfg, "different configuration", "transformer.hidden_dim: file 64 != preset 128")
+
+
+def test_file_written_before_angle_neighbors_existed(tmp_path, cfg):
+    # Such files were trained with the cross angles over all num_neighbors: they load where the preset says so.
+    path = tmp_path / "older.safetensors"
+    model = seeded_model(cfg, 0)
+    save_weights(path, model, cfg)
+    with safe_open(str(path), framework="pt") as handle:
+        metadata = handle.metadata()
+    arch = json.loads(metadata["architecture"])
+    del arch["cross_geometry"]["angle_neighbors"]
+    tensors = load_file(str(path))
+    save_file(tensors, str(path), metadata={**metadata, "architecture": json.dumps(arch)})
+    k = cfg["cross_geometry"]["num_neighbors"]
+    assert read_metadata(path)["architecture"]["cross_geometry"]["angle_neighbors"] == k
+    all_neighbours = load_config("indoor", {**OVERRIDES, "cross_geometry": {"angle_neighbors": k}})
+    load_weights(path, FLAT(all_neighbours), all_neighbours)
+    assert_refused(path, load_config("indoor", {**OVERRIDES, "cross_geometry": {"angle_neighbors": 2}}),
+                   "different configuration", f"cross_geometry.angle_neighbors: file {k} != preset 2")
 
 
 def test_tensors_that_do_not_fit_the_model(tmp_path, cfg):

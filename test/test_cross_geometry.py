@@ -132,8 +132,11 @@ def test_cross_angles_match_their_definition(cfg):
     rng = np.random.default_rng(7)
     points_p, points_q = room_like(rng, 40), room_like(rng, 35)
     g = compute_cross_geometry(points_p, points_q, torch.tensor(1.0, dtype=torch.float64), cfg)
+    angle_k = int(cfg["angle_neighbors"])
+    assert g.angles_pq.shape == (angle_k, 40, 35) and g.angles_qp.shape == (angle_k, 35, 40)
     for _ in range(50):
-        i, j, slot = rng.integers(40), rng.integers(35), rng.integers(g.neighbors_p.shape[1])
+        # slot x of the angles is the x-th NEAREST ball neighbour (the k_a nearest of the k)
+        i, j, slot = rng.integers(40), rng.integers(35), rng.integers(angle_k)
         x = g.neighbors_p[i, slot] if g.neighbors_mask_p[i, slot] else g.neighbors_p[i, 0]
         a = g.eigen_features_p[i] - g.eigen_features_q[j]
         b = g.eigen_features_p[x] - g.eigen_features_q[j]
@@ -152,6 +155,20 @@ def test_eigen_features_follow_the_paper(cfg):
     torch.testing.assert_close(g.eigen_features_p[:, 1:], g.eigenvalues_p)
     torch.testing.assert_close(g.eigen_features_p[:, 0], (g.eigenvalues_p - centre).norm(dim=1) / extent)
     assert (g.eigenvalues_p[:, :-1] <= g.eigenvalues_p[:, 1:] + 1e-15).all()
+
+
+def test_angle_neighbors_choose_how_many_neighbours_enter_the_angles(cfg):
+    rng = np.random.default_rng(9)
+    points_p, points_q = room_like(rng, 30), room_like(rng, 25)
+    alpha = torch.tensor(1.0, dtype=torch.float64)
+    full = compute_cross_geometry(points_p, points_q, alpha, {**cfg, "angle_neighbors": cfg["num_neighbors"]})
+    few = compute_cross_geometry(points_p, points_q, alpha, {**cfg, "angle_neighbors": 2})
+    assert full.angles_pq.shape[0] == cfg["num_neighbors"] and few.angles_pq.shape[0] == 2
+    torch.testing.assert_close(few.angles_pq, full.angles_pq[:2])       # the nearest two slots, unchanged
+    torch.testing.assert_close(few.plan, full.plan)                       # nothing else depends on it
+    for bad in (0, int(cfg["num_neighbors"]) + 1):
+        with pytest.raises(ValueError, match="angle_neighbors"):
+            compute_cross_geometry(points_p, points_q, alpha, {**cfg, "angle_neighbors": bad})
 
 
 @pytest.mark.parametrize("bad,match", [(torch.zeros(5, 2), r"\(N, 3\)"), (torch.zeros(1, 3), "at least 2"),

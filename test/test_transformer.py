@@ -61,6 +61,19 @@ def test_lookup_matches_direct_linear_of_sinusoid():
     assert lookup.max_over(u).shape == (40, 30, 16)
 
 
+def test_lookup_gives_the_same_values_with_and_without_autograd():
+    # inference runs the running maximum in reused buffers; training needs the differentiable path
+    torch.manual_seed(3)
+    lookup = SinusoidLookup(64, 16, table_size=512)
+    u = torch.rand(6, 70, 500) * 20.0            # 35 000 entries: more than one chunk of the running maximum
+    with torch.no_grad():
+        fast = lookup.max_over(u)
+    sigma = torch.tensor(1.0, requires_grad=True)
+    slow = lookup.max_over(u / sigma)
+    assert slow.requires_grad and not fast.requires_grad
+    assert torch.equal(fast, slow.detach())
+
+
 def test_lookup_passes_gradient_to_sigma_and_weights():
     torch.manual_seed(2)
     lookup = SinusoidLookup(32, 8, table_size=512).double()

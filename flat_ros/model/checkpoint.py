@@ -93,8 +93,20 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"weights file {path} is not a flat_ros weights file (format={raw.get('format')!r})")
     if raw.get("version") != str(VERSION):
         raise CheckpointError(f"weights file {path} has version {raw.get('version')}, this flat_ros reads {VERSION}")
-    return {"preset": raw.get("preset", ""), "architecture": json.loads(raw["architecture"]),
+    return {"preset": raw.get("preset", ""), "architecture": with_implied_keys(json.loads(raw["architecture"])),
             "provenance": json.loads(raw.get("provenance", "{}"))}
+
+
+def with_implied_keys(arch: dict[str, Any]) -> dict[str, Any]:
+    """``arch`` with the architecture keys added after a file was written set to the behaviour that file was
+    trained with, so weights from an earlier flat_ros still load under a preset that states that behaviour.
+
+    ``cross_geometry.angle_neighbors``: before the key existed the cross angles ran over all ``num_neighbors``.
+    """
+    cross = arch.get("cross_geometry")
+    if isinstance(cross, dict) and "angle_neighbors" not in cross and "num_neighbors" in cross:
+        arch = {**arch, "cross_geometry": {**cross, "angle_neighbors": cross["num_neighbors"]}}
+    return arch
 
 
 def load_weights(path: str | Path, model: torch.nn.Module, cfg: dict[str, Any]) -> dict[str, Any]:

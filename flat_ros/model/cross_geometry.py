@@ -34,7 +34,11 @@ Conventions fixed here (the paper is silent on them):
 * Similarity: ``s = S * max(N, M)``. With uniform marginals every plan entry is at most ``min(1/N, 1/M)``, so
   s lies in [0, 1] by construction (a clamp only absorbs round-off) and ``1 - s`` in [0, 1].
 * Cross angles: ``theta^x_ij`` in radians in [0, pi]; where either vector is ~0 (two eigen features coincide) the
-  product of norms is floored at 1e-12, so the angle tends to 90 degrees (finite, never NaN).
+  product of norms is floored at 1e-12, so the angle tends to 90 degrees (finite, never NaN). x runs over the
+  ``angle_neighbors`` (k_a) nearest of the k ball neighbours. The paper uses all k = 10; a smaller k_a (3 is the
+  triplet count of GeoTransformer's self-attention angles) is the CPU budget's knob, because the maximum over x
+  costs k_a lookups per (i, j) and direction and is the largest part of FLAT's cost over vanilla cross-attention
+  (BENCHMARKS.md, transformer section). Weights are bound to it (it is an architecture key).
 """
 from __future__ import annotations
 
@@ -48,6 +52,7 @@ _SIGN_COS_TOL = 0.05   # |cos(v, p - centroid)| below which the normal fades to 
 _EIGEN_GAP_TOL = 0.05  # (lambda2 - lambda1) / lambda3 below which the smallest eigenvector is not unique
 _TINY = 1e-12
 _LOG_FLOOR = -80.0     # exponents below this are treated as this (e^-80 ~ 2e-35)
+_LOG2_E = 1.0 / math.log(2.0)
 
 
 @dataclass
@@ -71,8 +76,8 @@ class CrossGeometry:
     similarity: torch.Tensor           # (N, M) s = plan * max(N, M), in [0, 1]
     eigen_features_p: torch.Tensor     # (N, 4) f^g
     eigen_features_q: torch.Tensor     # (M, 4)
-    angles_pq: torch.Tensor            # (k, N, M) theta^x_ij, slot x over the neighbours of p_i (radians)
-    angles_qp: torch.Tensor            # (k, M, N) theta^y_ji, slot y over the neighbours of q_j (radians)
+    angles_pq: torch.Tensor            # (k_a, N, M) theta^x_ij, x over the k_a nearest neighbours of p_i (radians)
+    angles_qp: torch.Tensor            # (k_a, M, N) theta^y_ji, y over the k_a nearest neighbours of q_j (radians)
 
 
 def check_points(points: torch.Tensor, name: str) -> None:
@@ -145,9 +150,14 @@ def cost_embedding(points: torch.Tensor, normals: torch.Tensor, alpha: torch.Ten
 
 
 def _exp(x: torch.Tensor) -> torch.Tensor:
-    """``exp(x)`` with x floored at ``_LOG_FLOOR``: float32 ``exp`` takes a ~10x slower path where it underflows,
-    and entries below e^-80 (relative to the largest) are irrelevant to a transport plan."""
-    return torch.exp(x.clamp_min(_LOG_FLOOR))
+    """``exp(x)`` with x floored at ``_LOG_FLOOR``, computed as ``2^(x log2 e)``.
+
+    Entries below e^-80 (relative to the largest) are irrelevant to a transport plan, and the floor keeps float32
+    off its ~10x slower underflow path. ``exp2`` is used because on CPU torch's vectorised ``exp2`` runs 3-7x
+    faster than its ``exp`` (benchmarks/bench_transformer.py, GW row) at the same float32 accuracy, and the
+    exponentials are most of the Gromov-Wasserstein time.
+    """
+    return torch.exp2(x.clamp_min(_LOG_FLOOR).mul_(_LOG2_E))
 
 
 def _logsumexp(x: torch.Tensor, dim: int) -> torch.Tensor:
@@ -280,6 +290,9 @@ def compute_cross_geometry(points_p: torch.Tensor, points_q: torch.Tensor, alpha
     if points_p.dtype != points_q.dtype or points_p.device != points_q.device:
         raise ValueError("points_p and points_q must share dtype and device")
     k, radius = int(cfg["num_neighbors"]), float(cfg["neighbor_radius"])
+    angle_k = int(cfg["angle_neighbors"])
+    if not 1 <= angle_k <= k:
+        raise ValueError(f"cross_geometry.angle_neighbors must be in [1, num_neighbors = {k}], got {angle_k}")
     points_p, points_q = points_p.detach(), points_q.detach()
     with torch.no_grad():
         nbr_p, mask_p = ball_neighbors(points_p, k, radius)
@@ -289,8 +302,8 @@ def compute_cross_geometry(points_p: torch.Tensor, points_q: torch.Tensor, alpha
         center = torch.cat([evals_p, evals_q], dim=0).mean(dim=0)
         fg_p = eigen_features(points_p, evals_p, center)
         fg_q = eigen_features(points_q, evals_q, center)
-        angles_pq = cross_angles(fg_p, fg_q, nbr_p, mask_p)
-        angles_qp = cross_angles(fg_q, fg_p, nbr_q, mask_q)
+        angles_pq = cross_angles(fg_p, fg_q, nbr_p[:, :angle_k], mask_p[:, :angle_k])
+        angles_qp = cross_angles(fg_q, fg_p, nbr_q[:, :angle_k], mask_q[:, :angle_k])
     embed_p, embed_q = cost_embedding(points_p, normals_p, alpha), cost_embedding(points_q, normals_q, alpha)
     raw_p, raw_q = squared_distances(embed_p), squared_distances(embed_q)
     scale = torch.maximum(raw_p.detach().max(), raw_q.detach().max()).clamp_min(_TINY)

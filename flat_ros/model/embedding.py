@@ -19,7 +19,7 @@ from torch import nn
 
 # Entries of the (k, entries) input processed per step of the running maximum: small enough that a chunk's
 # (rows, width) slices stay in the CPU cache, large enough that the Python loop overhead is negligible.
-_CHUNK_ROWS = 8192
+_CHUNK_ROWS = 16384
 
 
 def sinusoidal_embedding(x: torch.Tensor, dim: int) -> torch.Tensor:
@@ -83,13 +83,24 @@ class SinusoidLookup(nn.Module):
 
         Slot-major input keeps every slot contiguous. The maximum is a running maximum over the k slices of each
         chunk of entries, ``row[a] + w * (row[a+1] - row[a])`` per slice; nothing of size ``k x entries x out_dim``
-        is allocated.
+        is allocated. Without autograd (inference) the same arithmetic runs in reused buffers
+        (:meth:`_running_max_inplace`), which is what makes it cheap on CPU; with autograd every step is a new
+        tensor so that the gradient reaches the table and ``u``.
         """
         if u.dim() < 2 or u.shape[0] == 0 or u[0].numel() == 0:
             raise ValueError(f"max_over needs a leading non-empty k dimension and entries, got {tuple(u.shape)}")
         u = u.to(self.linear.weight.dtype)
         packed, lo, step = self._table(u)
-        index, weight = self._positions(u.reshape(u.shape[0], -1), lo, step)
+        flat = u.reshape(u.shape[0], -1)
+        if torch.is_grad_enabled() and (flat.requires_grad or packed.requires_grad):
+            out = self._running_max_autograd(packed, flat, lo, step)
+        else:
+            out = self._running_max_inplace(packed, flat, lo, step)
+        return out.reshape(*u.shape[1:], out.shape[1])
+
+    def _running_max_autograd(self, packed: torch.Tensor, u: torch.Tensor, lo: float, step: float) -> torch.Tensor:
+        """The running maximum of the (k, entries) values ``u`` with out-of-place (differentiable) operations."""
+        index, weight = self._positions(u, lo, step)
         width = packed.shape[1] // 2
         out = packed.new_empty((index.shape[1], width))
         for start in range(0, index.shape[1], _CHUNK_ROWS):
@@ -100,4 +111,25 @@ class SinusoidLookup(nn.Module):
                 value = torch.addcmul(rows[:, :width], rows[:, width:], weight[slot, start:stop, None])
                 best = value if best is None else torch.maximum(best, value)
             out[start:stop] = best
-        return out.reshape(*u.shape[1:], width)
+        return out
+
+    def _running_max_inplace(self, packed: torch.Tensor, u: torch.Tensor, lo: float, step: float) -> torch.Tensor:
+        """The same running maximum as :meth:`_running_max_autograd` (same values), without autograd: positions
+        are computed per chunk and every intermediate lives in two buffers reused across chunks and slots."""
+        slots, entries = u.shape
+        width = packed.shape[1] // 2
+        out = packed.new_empty((entries, width))
+        rows = packed.new_empty((min(_CHUNK_ROWS, entries), 2 * width))
+        value = packed.new_empty((min(_CHUNK_ROWS, entries), width))
+        for start in range(0, entries, _CHUNK_ROWS):
+            stop = min(start + _CHUNK_ROWS, entries)
+            count = stop - start
+            index, weight = self._positions(u[:, start:stop], lo, step)
+            best = out[start:stop]
+            for slot in range(slots):
+                torch.index_select(packed, 0, index[slot], out=rows[:count])
+                target = best if slot == 0 else value[:count]
+                torch.addcmul(rows[:count, :width], rows[:count, width:], weight[slot, :, None], out=target)
+                if slot:
+                    torch.maximum(best, target, out=best)
+        return out
