@@ -17,7 +17,7 @@ it through ``/proc/self/clear_refs``; falls back to the process peak elsewhere).
 the ratio, which both sides of the same run share, more than absolute times.
 
 Run: ``.venv/bin/python benchmarks/bench_transformer.py [--preset indoor] [--points 300 | --real] [--repeats 10]
-[--threads 2]``
+[--threads 2] [--angle-neighbors K]``
 """
 from __future__ import annotations
 
@@ -94,10 +94,13 @@ def main() -> int:
     parser.add_argument("--real", action="store_true", help="superpoints of the first real indoor pair instead")
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--angle-neighbors", type=int, default=None,
+                        help="override cross_geometry.angle_neighbors (k_a) of the preset")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    cfg = load_config(args.preset)
+    overrides = {} if args.angle_neighbors is None else {"cross_geometry": {"angle_neighbors": args.angle_neighbors}}
+    cfg = load_config(args.preset, overrides)
     input_dim = int(cfg["backbone"]["coarse_dim"])
     model = FullGeometricTransformer(cfg["transformer"], cfg["cross_geometry"], input_dim).eval()
     rng = np.random.default_rng(0)
@@ -138,10 +141,11 @@ def main() -> int:
         peak_full = added_peak_mb(full)
         peak_vanilla = added_peak_mb(vanilla)
 
-    k, hidden = int(cfg["cross_geometry"]["num_neighbors"]), int(cfg["transformer"]["hidden_dim"])
+    k, hidden = int(cfg["cross_geometry"]["angle_neighbors"]), int(cfg["transformer"]["hidden_dim"])
     source = "real indoor pair" if args.real else "synthetic room"
     print(f"preset {args.preset}, {source}: N = {n}, M = {m} superpoints, hidden {hidden}, embedding "
-          f"{cfg['transformer']['embedding_dim']}, blocks {cfg['transformer']['blocks']}, {args.threads} threads, "
+          f"{cfg['transformer']['embedding_dim']}, cross-angle neighbours k_a = {k}, "
+          f"blocks {cfg['transformer']['blocks']}, {args.threads} threads, "
           f"{args.repeats} repeats")
     print(f"{'stage':32s} {'wall ms':>9s} {'cpu ms':>9s}")
     for name in cases:
