@@ -144,6 +144,15 @@ def test_other_version(tmp_path, cfg):
     assert_refused(path, cfg, "version 99")
 
 
+@pytest.mark.parametrize("architecture,problem", [(None, "no architecture metadata"),
+                                                  ("{not json", "not valid JSON"), ("[1, 2]", "not a JSON object")])
+def test_flat_ros_file_with_broken_metadata(tmp_path, cfg, architecture, problem):
+    path = tmp_path / "broken.safetensors"
+    metadata = {"format": FORMAT, "version": "1", **({} if architecture is None else {"architecture": architecture})}
+    save_file({"weight": torch.zeros(1)}, str(path), metadata=metadata)
+    assert_refused(path, cfg, problem)
+
+
 def test_file_from_a_different_architecture(tmp_path, cfg):
     other_cfg = load_config("indoor", {**OVERRIDES, "transformer": {"hidden_dim": 64}})
     path = tmp_path / "narrow.safetensors"
@@ -167,8 +176,9 @@ def test_file_written_before_angle_neighbors_existed(tmp_path, cfg):
     assert read_metadata(path)["architecture"]["cross_geometry"]["angle_neighbors"] == k
     all_neighbours = load_config("indoor", {**OVERRIDES, "cross_geometry": {"angle_neighbors": k}})
     load_weights(path, FLAT(all_neighbours), all_neighbours)
-    assert_refused(path, load_config("indoor", {**OVERRIDES, "cross_geometry": {"angle_neighbors": 2}}),
-                   "different configuration", f"cross_geometry.angle_neighbors: file {k} != preset 2")
+    fewer = load_config("indoor", {**OVERRIDES, "cross_geometry": {"angle_neighbors": 2}})
+    with pytest.raises(CheckpointError, match=f"cross_geometry.angle_neighbors: file {k} != preset 2"):
+        load_weights(path, FLAT(fewer), fewer)
 
 
 def test_tensors_that_do_not_fit_the_model(tmp_path, cfg):

@@ -93,8 +93,17 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"weights file {path} is not a flat_ros weights file (format={raw.get('format')!r})")
     if raw.get("version") != str(VERSION):
         raise CheckpointError(f"weights file {path} has version {raw.get('version')}, this flat_ros reads {VERSION}")
-    return {"preset": raw.get("preset", ""), "architecture": with_implied_keys(json.loads(raw["architecture"])),
-            "provenance": json.loads(raw.get("provenance", "{}"))}
+    try:
+        architecture_cfg = json.loads(raw["architecture"])
+        provenance = json.loads(raw.get("provenance", "{}"))
+    except KeyError as error:
+        raise CheckpointError(f"weights file {path} has no architecture metadata") from error
+    except json.JSONDecodeError as error:
+        raise CheckpointError(f"weights file {path} has metadata that is not valid JSON ({error})") from error
+    if not isinstance(architecture_cfg, dict):
+        raise CheckpointError(f"weights file {path}: its architecture metadata is not a JSON object")
+    return {"preset": raw.get("preset", ""), "architecture": with_implied_keys(architecture_cfg),
+            "provenance": provenance}
 
 
 def with_implied_keys(arch: dict[str, Any]) -> dict[str, Any]:
