@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# Score a weights file the way the model cards report it: FLAT next to FPFH + RANSAC and ICP from identity (one
+# `flat-ros benchmark --baselines` run per set) on fixed synthetic test sets, whose seeds are never used in
+# training (training uses seeds 0..steps, validation 500 000+, checkpoint selection 600 000+), and on the real
+# pairs of ../shared/data/real of the preset's kind (skipped when ../shared is absent).
+#
+#   tools/evaluate_weights.sh indoor|outdoor [WEIGHTS] [OUT_DIR]
+#
+# outdoor sets: "kitti" (the KITTI protocol: scans 10-15 m apart, 24 pairs, seeds 1 300 000+) and "wide"
+# (10-60 m apart, overlap 10-90 %, 24 pairs, seeds 1 200 000+, much harder than KITTI).
+# indoor sets: "match" (overlap 30-90 %, 24 pairs, seeds 1 000 000+) and "lomatch" (10-30 %, seeds 1 100 000+).
+# Writes OUT_DIR/SET.md (the summary) and OUT_DIR/SET.json (one object per pair and method); the sets are cached
+# in OUT_DIR/sets.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+preset=${1:?usage: tools/evaluate_weights.sh indoor|outdoor [WEIGHTS] [OUT_DIR]}
+weights=${2:-flat_ros/weights/$preset.safetensors}
+out=${3:-out/eval_$preset}
+cli=.venv/bin/flat-ros
+[ -x "$cli" ] || { echo "run 'make setup' first (no $cli)" >&2; exit 2; }
+mkdir -p "$out/sets"
+
+simulate() {  # simulate NAME ARGS...: a cached synthetic set
+    [ -f "$out/sets/$1/pairs.json" ] || "$cli" simulate "$out/sets/$1" "${@:2}" >/dev/null
+}
+
+case "$preset" in
+    outdoor)
+        simulate kitti --kind outdoor --pairs 24 --seed 1300000 --min-separation 10 --max-separation 15 \
+            --overlap 0.1 0.95
+        simulate wide --kind outdoor --pairs 24 --seed 1200000 --min-separation 10
+        sets=(kitti wide) ;;
+    indoor)
+        simulate match --kind indoor --pairs 24 --seed 1000000 --overlap 0.3 0.9
+        simulate lomatch --kind indoor --pairs 24 --seed 1100000 --overlap 0.1 0.3
+        sets=(match lomatch) ;;
+    *) echo "preset must be indoor or outdoor, got '$preset'" >&2; exit 2 ;;
+esac
+
+real=../shared/data/real
+if [ -f "$real/pairs.json" ]; then
+    # the real pairs of this preset's kind, with absolute cloud paths so the list can live in OUT_DIR
+    .venv/bin/python - "$real" "$preset" "$out/sets/real" <<'PY'
+import json, sys
+from pathlib import Path
+real, preset, dest = Path(sys.argv[1]).resolve(), sys.argv[2], Path(sys.argv[3])
+pairs = [p for p in json.loads((real / "pairs.json").read_text())
+         if p["category"].startswith("indoor") == (preset == "indoor")]
+for pair in pairs:
+    pair["source"], pair["target"] = str(real / pair["source"]), str(real / pair["target"])
+dest.mkdir(parents=True, exist_ok=True)
+(dest / "pairs.json").write_text(json.dumps(pairs, indent=1))
+PY
+    sets+=(real)
+else
+    echo "no $real/pairs.json: real pairs skipped" >&2
+fi
+
+for set in "${sets[@]}"; do
+    "$cli" benchmark "$out/sets/$set" --preset "$preset" --weights "$weights" --baselines \
+        --out "$out/$set.json" > "$out/$set.md"
+    echo "== $set ($out/$set.md)"
+    grep -E '^\| (flat|fpfh_ransac|icp) \|' "$out/$set.md" | head -3
+done
