@@ -20,6 +20,7 @@ data:
   data_dir: null
   num_workers: 6                 # simulator and neighbour pyramids run in these worker processes
   augment: true
+  augment_max_rotation_deg: 180  # largest random rotation of one cloud (the paper: full rotation)
 optim:
   lr: 1.0e-4
   weight_decay: 1.0e-6

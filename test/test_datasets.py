@@ -244,7 +244,7 @@ def test_augmentation_keeps_the_transform_exact(augment):
 @pytest.mark.parametrize("kind, amplitude", [("indoor", 0.0025), ("outdoor", 0.005)])
 def test_paper_augmentations(kind, amplitude):
     augment = augmentation_for(kind)
-    assert augment is (INDOOR_AUGMENTATION if kind == "indoor" else OUTDOOR_AUGMENTATION)
+    assert augment == (INDOOR_AUGMENTATION if kind == "indoor" else OUTDOOR_AUGMENTATION)
     source, target, T = _pair_arrays(seed=6)
     new_source, new_target, new_T = augment(source, target, T, np.random.default_rng(0))
     # Both clouds get independent noise of at most `amplitude` per coordinate; T stays right up to that noise.
@@ -260,7 +260,25 @@ def test_paper_augmentations(kind, amplitude):
         augmentation_for("underwater")
 
 
+def _rotation_angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def test_augmentation_rotation_stays_within_its_limit():
+    source, target, T = _pair_arrays(seed=7)
+    largest = {}
+    for limit in (30.0, 180.0):
+        augment = augmentation_for("indoor", max_rotation_deg=limit)
+        # Whichever cloud is turned by Q, R' R^T is Q or R Q^T R^T: a rotation by the angle of Q.
+        largest[limit] = max(_rotation_angle_deg(augment(source, target, T, np.random.default_rng(k))[2][:3, :3]
+                                                 @ T[:3, :3].T) for k in range(40))
+    assert 10.0 < largest[30.0] <= 30.0 + 1e-6
+    assert largest[180.0] > 90.0      # the paper's full rotation does reach large angles
+
+
 def test_augmentation_rejects_bad_settings():
+    with pytest.raises(ValueError, match="max_rotation_deg"):
+        Augmentation(rotate_one=True, max_rotation_deg=200.0)
     with pytest.raises(ValueError, match="scale_range"):
         Augmentation(scale_range=(1.2, 0.8))
     with pytest.raises(ValueError, match="noise_amplitude"):

@@ -3,10 +3,13 @@
 Indoor (3DMatch): a full random rotation of one of the two clouds and +-2.5 mm noise. Outdoor (KITTI): +-5 mm noise,
 one scale factor in [0.8, 1.2] and one shift of up to 2 m per axis applied to both clouds. Noise is uniform per
 coordinate (the GeoTransformer convention, (rand - 0.5) * 2 * amplitude); it does not touch the ground truth.
+The rotation's largest angle is a training-config key (``data.augment_max_rotation_deg``, default 180 = the
+paper's full rotation): a short CPU run can limit it, at the price of features that are robust to that range only.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -26,8 +29,11 @@ class Augmentation:
     noise_amplitude: float = 0.0
     scale_range: tuple[float, float] = (1.0, 1.0)
     max_shift: float = 0.0
+    max_rotation_deg: float = 180.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.max_rotation_deg <= 180.0:
+            raise ValueError(f"Augmentation: max_rotation_deg must be in [0, 180], got {self.max_rotation_deg}")
         lo, hi = self.scale_range
         if not 0.0 < lo <= hi:
             raise ValueError(f"Augmentation: scale_range must satisfy 0 < lo <= hi, got {self.scale_range}")
@@ -42,7 +48,7 @@ class Augmentation:
         R = np.asarray(T_target_source, dtype=np.float64)[:3, :3].copy()
         t = np.asarray(T_target_source, dtype=np.float64)[:3, 3].copy()
         if self.rotate_one:
-            Q = random_rotation(rng)
+            Q = random_rotation(rng, math.radians(self.max_rotation_deg))
             if rng.random() < 0.5:
                 source = source @ Q.T
                 R = R @ Q.T
@@ -66,9 +72,9 @@ INDOOR_AUGMENTATION = Augmentation(rotate_one=True, noise_amplitude=0.0025)
 OUTDOOR_AUGMENTATION = Augmentation(noise_amplitude=0.005, scale_range=(0.8, 1.2), max_shift=2.0)
 
 
-def augmentation_for(kind: str) -> Augmentation:
-    """The paper's augmentation for 'indoor' or 'outdoor' pairs."""
+def augmentation_for(kind: str, max_rotation_deg: float = 180.0) -> Augmentation:
+    """The paper's augmentation for 'indoor' or 'outdoor' pairs, its rotation limited to ``max_rotation_deg``."""
     table = {"indoor": INDOOR_AUGMENTATION, "outdoor": OUTDOOR_AUGMENTATION}
     if kind not in table:
         raise ValueError(f"augmentation_for: kind must be 'indoor' or 'outdoor', got {kind!r}")
-    return table[kind]
+    return replace(table[kind], max_rotation_deg=float(max_rotation_deg))

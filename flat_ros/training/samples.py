@@ -31,12 +31,12 @@ class PreparedPairs(Dataset):
     ``seed`` and the index) as GeoTransformer does, so augmentation acts on the points the network sees."""
 
     def __init__(self, raw: Callable[[int], RawPair], length: int, cfg: dict[str, Any], kind: str, augment: bool,
-                 seed: int) -> None:
+                 seed: int, max_rotation_deg: float = 180.0) -> None:
         self.raw = raw
         self.length = int(length)
         self.cfg = cfg
         self.kind = kind
-        self.augment = augment
+        self.augmentation = augmentation_for(kind, max_rotation_deg) if augment else None
         self.seed = int(seed)
 
     def __len__(self) -> int:
@@ -52,9 +52,9 @@ class PreparedPairs(Dataset):
         source, target = (preprocess_cloud(np.asarray(cloud), float(pre["voxel_size"]), int(pre["max_points"]),
                                            tuple(crop) if crop else None, seed=int(index))
                           for cloud in (pair["source"], pair["target"]))
-        if self.augment:
+        if self.augmentation is not None:
             rng = np.random.default_rng([self.seed, int(index)])
-            source, target, T = augmentation_for(self.kind)(source, target, T, rng)
+            source, target, T = self.augmentation(source, target, T, rng)
         pyramids = [build_pyramid(points, float(pre["voxel_size"]), int(pre["num_stages"]),
                                   float(pre["radius_factor"]), list(pre["neighbor_limits"]))
                     for points in (source, target)]
@@ -103,7 +103,8 @@ def build_pair_dataset(cfg: dict[str, Any], train_cfg: dict[str, Any], split: st
         raw = _from_dataset(dataset)
         length = steps * 64 if train else min(len(dataset), int(data["val_pairs"]))
     return PreparedPairs(raw, length, cfg, kind, augment=train and bool(data.get("augment", True)),
-                         seed=int(train_cfg["seed"]))
+                         seed=int(train_cfg["seed"]),
+                         max_rotation_deg=float(data.get("augment_max_rotation_deg", 180.0)))
 
 
 def to_device(sample: dict[str, Any], device: torch.device) -> dict[str, Any]:
