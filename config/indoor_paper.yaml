@@ -65,6 +65,7 @@ estimation:
   ransac_max_iterations: 50000
   ransac_confidence: 0.999
   ransac_distance: 0.05
+  ransac_top_k: 0                  # RANSAC on the k best-scored correspondences (0: all; the paper samples 5000..250)
 refinement:
   method: none                     # none | kiss_icp | open3d
   open3d_variant: point_to_plane   # point_to_plane | gicp (method open3d)

@@ -12,11 +12,12 @@ import torch
 from flat_ros.config import load_config
 from flat_ros.geometry.transforms import (apply_transform, axis_angle_to_matrix, make_transform, random_rotation,
                                           rotation_error_deg, translation_error)
+from flat_ros.registration.estimation import estimate_transform
 from flat_ros.registration.lgr import local_to_global
 from flat_ros.registration.procrustes import weighted_procrustes
 from flat_ros.registration.ransac import ransac_correspondences
 from flat_ros.registration.refine import gauss_newton_covariance, refine
-from flat_ros.registration.result import COVARIANCE_CAP, COVARIANCE_FLOOR
+from flat_ros.registration.result import COVARIANCE_CAP, COVARIANCE_FLOOR, Correspondences
 
 torch.set_num_threads(1)
 
@@ -154,6 +155,29 @@ def test_ransac_recovers_the_transform_with_half_outliers():
         ransac_correspondences(source[:2], target[:2], 0.05, 100, 0.99)
     with pytest.raises(ValueError, match="confidence"):
         ransac_correspondences(source, target, 0.05, 100, 1.5)
+
+
+def test_ransac_on_the_best_scored_correspondences():
+    # 100 well-scored true matches and 300 poorly scored ones that agree on ANOTHER transform: RANSAC on all of
+    # them finds the larger, wrong consensus; on the top 100 by score it finds the truth. Inliers cover all 400.
+    rng = np.random.default_rng(6)
+    T_true, T_decoy = _random_transform(rng), _random_transform(rng)
+    source = rng.uniform(-2, 2, size=(400, 3))
+    target = np.concatenate([apply_transform(T_true, source[:100]), apply_transform(T_decoy, source[100:])])
+    scores = np.concatenate([rng.uniform(0.6, 1.0, 100), rng.uniform(0.0, 0.5, 300)])
+    order = rng.permutation(400)
+    corr = Correspondences(source[order], target[order], scores[order])
+    cfg = {**load_config("indoor")["estimation"], "method": "ransac"}
+    results = {}
+    for top_k in (0, 100):
+        T, inliers, rmse = estimate_transform(corr, np.zeros(400, dtype=np.int64), {**cfg, "ransac_top_k": top_k})
+        results[top_k] = T
+        assert inliers.shape == (400,) and rmse < 0.05
+    assert rotation_error_deg(results[0][:3, :3], T_decoy[:3, :3]) < 0.5
+    assert rotation_error_deg(results[100][:3, :3], T_true[:3, :3]) < 0.5
+    assert translation_error(results[100][:3, 3], T_true[:3, 3]) < 0.02
+    with pytest.raises(ValueError, match="ransac_top_k"):
+        estimate_transform(corr, np.zeros(400, dtype=np.int64), {**cfg, "ransac_top_k": -1})
 
 
 # --- ICP refinement and covariance ------------------------------------------------------------------------------

@@ -29,11 +29,29 @@ def estimate_transform(corr: Correspondences, patch_index: np.ndarray, cfg: dict
                                      float(cfg["acceptance_radius"]), int(cfg["lgr_rounds"]),
                                      int(cfg["lgr_min_correspondences"]))
     else:
-        T, inliers = ransac_correspondences(corr.source, corr.target, float(cfg["ransac_distance"]),
-                                            int(cfg["ransac_max_iterations"]), float(cfg["ransac_confidence"]),
-                                            seed=seed)
+        T, inliers = _ransac(corr, cfg, seed)
     inliers = np.asarray(inliers, dtype=bool)
     if inliers.sum() < 3 or not np.isfinite(T).all():
         return None
     residual = np.linalg.norm(corr.source[inliers] @ T[:3, :3].T + T[:3, 3] - corr.target[inliers], axis=1)
     return T, inliers, float(np.sqrt(np.mean(residual ** 2)))
+
+
+def _ransac(corr: Correspondences, cfg: dict[str, Any], seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Correspondence RANSAC on the ``ransac_top_k`` highest-scored correspondences (0: all of them), and the
+    inlier mask of its transform over ALL correspondences (residual below ``ransac_distance``).
+
+    Restricting the hypotheses to the best-scored matches is the paper's sampled protocol (5000 ... 250
+    correspondences); with weights trained for a short time it registers more pairs than RANSAC on everything.
+    """
+    distance, top_k = float(cfg["ransac_distance"]), int(cfg["ransac_top_k"])
+    if top_k < 0:
+        raise ValueError(f"estimation.ransac_top_k must be >= 0 (0: all correspondences), got {top_k}")
+    source, target = corr.source, corr.target
+    if 0 < top_k < len(corr):
+        keep = np.argsort(-np.asarray(corr.scores), kind="stable")[:top_k]
+        source, target = source[keep], target[keep]
+    T, _ = ransac_correspondences(source, target, distance, int(cfg["ransac_max_iterations"]),
+                                  float(cfg["ransac_confidence"]), seed=seed)
+    residual = np.linalg.norm(corr.source @ T[:3, :3].T + T[:3, 3] - corr.target, axis=1)
+    return T, residual < distance
