@@ -59,14 +59,14 @@ fine_matching:
   temperature: 0.1                 # fixed temperature of unit_distance
   dustbin_init: -7.5               # dustbin score: break-even distance 0.75, between the circle margins
 estimation:
-  method: lgr                      # lgr (local-to-global) or ransac
+  method: ransac                   # lgr (local-to-global) or ransac; ransac on the top 500 registers more pairs with these weights
   acceptance_radius: 0.6           # inlier threshold (m)
   lgr_rounds: 5
   lgr_min_correspondences: 3
   ransac_max_iterations: 50000
   ransac_confidence: 0.999
   ransac_distance: 0.3
-  ransac_top_k: 0                  # RANSAC on the k best-scored correspondences (0: all; the paper samples 5000..250)
+  ransac_top_k: 500                # RANSAC on the k best-scored correspondences (0: all; the paper samples 5000..250)
 refinement:
   method: none                     # none | kiss_icp | open3d
   open3d_variant: point_to_plane   # point_to_plane | gicp (method open3d)

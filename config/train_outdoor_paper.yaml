@@ -21,6 +21,7 @@ data:
   data_dir: null
   num_workers: 6                 # simulator and neighbour pyramids run in these worker processes
   augment: true
+  augment_max_rotation_deg: 180  # indoor only: the outdoor (KITTI) augmentation rotates nothing
 optim:
   lr: 1.0e-4
   weight_decay: 1.0e-6

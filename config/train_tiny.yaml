@@ -19,6 +19,7 @@ data:
   data_dir: null
   num_workers: 0
   augment: true
+  augment_max_rotation_deg: 180  # largest random rotation of one cloud (indoor; the paper: full rotation)
 optim:
   lr: 1.0e-4
   weight_decay: 1.0e-6
