@@ -15,12 +15,21 @@ from flat_ros import commands
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """Collect every sub-command module into one argparse parser."""
+def _command_module_names(argv: list[str]) -> list[str]:
+    """The sub-command modules the parser needs: only the one named by ``argv[0]`` when it names one (so a command
+    imports its own dependencies, not every command's: torch, open3d and rclpy take seconds), else all of them
+    (``--help``, a typo: the parser lists every command)."""
+    names = sorted(info.name for info in pkgutil.iter_modules(commands.__path__))
+    wanted = argv[0].replace("-", "_") if argv else ""
+    return [wanted] if wanted in names else names
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """An argparse parser with the sub-command modules that ``argv`` needs (all of them when argv is None)."""
     parser = argparse.ArgumentParser(prog="flat-ros", description="FLAT point cloud registration tools")
     sub = parser.add_subparsers(dest="command", required=True)
-    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
-        module = importlib.import_module(f"flat_ros.commands.{info.name}")
+    for name in _command_module_names([] if argv is None else argv):
+        module = importlib.import_module(f"flat_ros.commands.{name}")
         command = sub.add_parser(module.NAME, help=module.HELP, description=module.HELP)
         module.add_arguments(command)
         command.set_defaults(handler=module.run)
@@ -29,7 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point: parse, dispatch, and turn expected errors into a one-line message and exit code 2."""
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(argv).parse_args(argv)
     try:
         return int(args.handler(args) or 0)
     except (ValueError, FileNotFoundError, KeyError, RuntimeError) as error:

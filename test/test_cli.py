@@ -1,0 +1,40 @@
+"""The flat-ros dispatcher: a sub-command imports only its own module (torch and rclpy take seconds to import, and
+`flat-ros simulate` needs neither), while `--help` and unknown commands still see every command."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+PROBE = """
+import sys
+from flat_ros.cli import build_parser
+parser = build_parser({argv!r})
+print(sorted(parser._subparsers._group_actions[0].choices), 'torch' in sys.modules, 'rclpy' in sys.modules)
+"""
+
+
+def _probe(argv: list[str]) -> str:
+    done = subprocess.run([sys.executable, "-c", PROBE.format(argv=argv)], capture_output=True, text=True,
+                          timeout=120, check=True)
+    return done.stdout.strip()
+
+
+def test_a_named_command_imports_only_its_module():
+    assert _probe(["simulate", "--help"]) == "['simulate'] False False"
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["no-such-command"], []])
+def test_help_and_unknown_commands_list_every_command(argv):
+    choices = _probe(argv)
+    for name in ("bag-eval", "bag-play", "benchmark", "demo", "loop-check", "make-bag", "register", "simulate",
+                 "train"):
+        assert f"'{name}'" in choices
+
+
+def test_unknown_command_is_an_argparse_error_listing_the_commands():
+    done = subprocess.run([sys.executable, "-m", "flat_ros.cli", "no-such-command"], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 2
+    assert "invalid choice: 'no-such-command'" in done.stderr and "'register'" in done.stderr
