@@ -33,4 +33,5 @@ training:
   num_fine_pairs: 128            # GeoTransformer's num_targets
   min_pair_overlap: 0.1          # GeoTransformer's positive_overlap
   checkpoint_every: 500          # steps
+  snapshot_every: 2000           # steps: weights kept in snapshots/ for checkpoint selection (0: none)
   log_every: 50

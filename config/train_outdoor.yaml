@@ -25,4 +25,5 @@ training:
   num_fine_pairs: 128            # ground-truth superpoint pairs (highest overlap) supervised by the fine loss
   min_pair_overlap: 0.1          # a superpoint pair counts as positive above this overlap ratio
   checkpoint_every: 50           # steps
+  snapshot_every: 100            # steps: weights kept in snapshots/ for checkpoint selection (0: none)
   log_every: 10

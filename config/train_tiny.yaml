@@ -32,4 +32,5 @@ training:
   num_fine_pairs: 16
   min_pair_overlap: 0.1
   checkpoint_every: 2            # steps
+  snapshot_every: 3              # steps: weights kept in snapshots/ for checkpoint selection (0: none)
   log_every: 1

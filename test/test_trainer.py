@@ -24,7 +24,7 @@ from flat_ros.data.simulator import simulate_pair
 from flat_ros.model.checkpoint import load_weights, read_metadata
 from flat_ros.model.flat import FLAT
 from flat_ros.registration.flat_registrar import FlatRegistrar
-from flat_ros.training.trainer import BEST_WEIGHTS, LAST_WEIGHTS, STATE_FILE, Trainer
+from flat_ros.training.trainer import BEST_WEIGHTS, LAST_WEIGHTS, SNAPSHOT_DIR, STATE_FILE, Trainer
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "config" / "train_tiny.yaml"
@@ -119,6 +119,9 @@ def test_checkpoints_load_into_the_model_and_the_registrar(tiny_run: Run) -> Non
     for name, tensor in model.state_dict().items():
         assert torch.equal(tensor, state["model"][f"model.{name}"]), name
     assert read_metadata(out / BEST_WEIGHTS)["provenance"]["steps"] in (2, 4)
+    # snapshot_every 3 over 4 steps: the weights of step 3 alone are kept for checkpoint selection
+    assert sorted(p.name for p in (out / SNAPSHOT_DIR).iterdir()) == ["step_3.safetensors"]
+    assert read_metadata(out / SNAPSHOT_DIR / "step_3.safetensors")["provenance"]["steps"] == 3
     registrar = FlatRegistrar("indoor", weights=out / BEST_WEIGHTS, device="cpu",
                               overrides={"preprocessing": {"max_points": 300}})
     assert registrar.trained

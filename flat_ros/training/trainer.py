@@ -32,6 +32,9 @@ from flat_ros.training.validation import validate
 STATE_FILE = "last_state.pt"
 LAST_WEIGHTS = "last.safetensors"
 BEST_WEIGHTS = "best.safetensors"
+#: Sub-directory of the run holding the weights of every ``training.snapshot_every``-th step (step_N.safetensors), so
+#: checkpoints can be chosen afterwards on a larger selection set than the run's validation pairs.
+SNAPSHOT_DIR = "snapshots"
 #: Files a run leaves in its output directory besides the state; finding them without the state stops a resume.
 RUN_FILES = (LAST_WEIGHTS, BEST_WEIGHTS, "train_metrics.csv", "val_metrics.csv")
 
@@ -148,6 +151,14 @@ class Trainer:
         tmp.replace(self.output_dir / STATE_FILE)
         save_weights(self.output_dir / LAST_WEIGHTS, self.model, self.cfg, self.provenance())
 
+    def save_snapshot(self) -> None:
+        """Keep the current weights as ``snapshots/step_<step>.safetensors`` (rank 0 only)."""
+        if not self.ctx.is_main:
+            return
+        (self.output_dir / SNAPSHOT_DIR).mkdir(parents=True, exist_ok=True)
+        save_weights(self.output_dir / SNAPSHOT_DIR / f"step_{self.step}.safetensors", self.model, self.cfg,
+                     self.provenance())
+
     def provenance(self) -> dict[str, Any]:
         """What a model card needs to say about how these weights were made."""
         return {"steps": self.step, "wall_seconds": round(self.wall_seconds, 1), "world_size": self.ctx.world_size,
@@ -222,6 +233,7 @@ class Trainer:
     def fit(self) -> dict[str, Any]:
         """Train until ``total_steps``, validating and checkpointing as configured; returns a summary."""
         every = int(self.train_cfg["training"]["checkpoint_every"])
+        snapshot_every = int(self.train_cfg["training"].get("snapshot_every", 0))
         log_every = int(self.train_cfg["training"]["log_every"])
         bar = tqdm(total=self.total_steps, initial=self.step, disable=self.quiet, dynamic_ncols=True)
         running: dict[str, float] = {}
@@ -247,6 +259,8 @@ class Trainer:
                     bar.write(f"step {self.step}: validation {json.dumps(rounded)}")
             if self.step % every == 0:
                 self.save_checkpoint()
+            if snapshot_every and self.step % snapshot_every == 0:
+                self.save_snapshot()
         bar.close()
         if self.ctx.is_main and self.total_steps % self.steps_per_epoch != 0:
             last_val = self.run_validation()
