@@ -28,7 +28,7 @@ for weights in $(ls "$run"/snapshots/step_*.safetensors | sort -V); do
     step=$(basename "$weights" .safetensors); step=${step#step_}
     [ "$step" -ge "$min_step" ] || continue
     [ -f "$out/step_$step.json" ] || "$cli" benchmark "$out/set" --preset "$preset" --weights "$weights" \
-        --out "$out/step_$step.json" > "$out/step_$step.md"
+        --out "$out/step_$step.json" > "$out/step_$step.md" 2> "$out/step_$step.log"
     # the summary row of FLAT: | flat | pairs | IR | FMR | RR | ...
     row=$(grep -m1 -E '^\| flat \| [0-9]+ \|' "$out/step_$step.md")
     recall=$(echo "$row" | awk -F'|' '{gsub(/ /, "", $6); print $6}')
