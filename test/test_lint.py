@@ -70,3 +70,17 @@ def test_core_modules_import_without_rclpy() -> None:
     imported = int(run.stdout.strip().splitlines()[-1])
     # flat_ros has well over 50 core modules; a walk that found few of them would prove nothing.
     assert imported > 50, f"only {imported} core modules were found"
+
+
+@pytest.mark.parametrize("script", sorted(str(p.relative_to(REPO)) for p in REPO.glob("tools/*.sh"))
+                         + sorted(str(p.relative_to(REPO)) for p in REPO.glob("launch_scripts/*.sh")))
+def test_shell_scripts_parse(script: str) -> None:
+    run = subprocess.run(["bash", "-n", script], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0, run.stderr
+
+
+@pytest.mark.parametrize("script", ["tools/evaluate_weights.sh", "tools/select_checkpoint.sh"])
+def test_weight_tools_refuse_an_unknown_preset(script: str, tmp_path: Path) -> None:
+    run = subprocess.run(["bash", script, "underwater", str(tmp_path)], cwd=REPO, capture_output=True, text=True,
+                         timeout=60)
+    assert run.returncode == 2 and "preset must be indoor or outdoor, got 'underwater'" in run.stderr

@@ -17,6 +17,10 @@ preset=${1:?usage: tools/evaluate_weights.sh indoor|outdoor [WEIGHTS] [OUT_DIR]}
 weights=${2:-flat_ros/weights/$preset.safetensors}
 out=${3:-out/eval_$preset}
 cli=.venv/bin/flat-ros
+case "$preset" in
+    indoor|outdoor) ;;
+    *) echo "preset must be indoor or outdoor, got '$preset'" >&2; exit 2 ;;
+esac
 [ -x "$cli" ] || { echo "run 'make setup' first (no $cli)" >&2; exit 2; }
 mkdir -p "$out/sets"
 
@@ -34,7 +38,6 @@ case "$preset" in
         simulate match --kind indoor --pairs 24 --seed 1000000 --overlap 0.3 0.9
         simulate lomatch --kind indoor --pairs 24 --seed 1100000 --overlap 0.1 0.3
         sets=(match lomatch) ;;
-    *) echo "preset must be indoor or outdoor, got '$preset'" >&2; exit 2 ;;
 esac
 
 real=../shared/data/real
