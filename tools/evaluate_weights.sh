@@ -24,8 +24,9 @@ esac
 [ -x "$cli" ] || { echo "run 'make setup' first (no $cli)" >&2; exit 2; }
 mkdir -p "$out/sets"
 
-simulate() {  # simulate NAME ARGS...: a cached synthetic set
-    [ -f "$out/sets/$1/pairs.json" ] || "$cli" simulate "$out/sets/$1" "${@:2}" >/dev/null
+simulate() {  # simulate NAME ARGS...: a cached synthetic set (its progress and messages in sets/NAME.log)
+    [ -f "$out/sets/$1/pairs.json" ] && return
+    "$cli" simulate "$out/sets/$1" "${@:2}" > "$out/sets/$1.log" 2>&1 || { tail -5 "$out/sets/$1.log" >&2; exit 1; }
 }
 
 case "$preset" in

@@ -21,7 +21,11 @@ case "$preset" in
     indoor) set_args=(--kind indoor --overlap 0.1 0.9) ;;
     *) echo "preset must be indoor or outdoor, got '$preset'" >&2; exit 2 ;;
 esac
-[ -f "$out/set/pairs.json" ] || "$cli" simulate "$out/set" --pairs 24 --seed 600000 "${set_args[@]}" >/dev/null
+mkdir -p "$out"
+if [ ! -f "$out/set/pairs.json" ]; then
+    "$cli" simulate "$out/set" --pairs 24 --seed 600000 "${set_args[@]}" > "$out/set.log" 2>&1 \
+        || { tail -5 "$out/set.log" >&2; exit 1; }
+fi
 
 best="" best_recall=-1
 for weights in $(ls "$run"/snapshots/step_*.safetensors | sort -V); do
