@@ -7,7 +7,8 @@
 #
 #   tools/select_checkpoint.sh indoor|outdoor RUN_DIR [MIN_STEP]
 #
-# Prints one line per snapshot (step, IR, FMR, RR) and the best; results in RUN_DIR/selection/.
+# Prints one line per snapshot (step, IR, FMR, RR) and the best (ties go to the later, longer-trained one);
+# results in RUN_DIR/selection/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 preset=${1:?usage: tools/select_checkpoint.sh indoor|outdoor RUN_DIR [MIN_STEP]}
@@ -37,7 +38,7 @@ for weights in $(ls "$run"/snapshots/step_*.safetensors | sort -V); do
     row=$(grep -m1 -E '^\| flat \| [0-9]+ \|' "$out/step_$step.md")
     recall=$(echo "$row" | awk -F'|' '{gsub(/ /, "", $6); print $6}')
     echo "step $step: IR $(echo "$row" | awk -F'|' '{print $4}')% FMR $(echo "$row" | awk -F'|' '{print $5}')% RR $recall%"
-    if awk -v a="$recall" -v b="$best_recall" 'BEGIN {exit !(a > b)}'; then best=$weights best_recall=$recall; fi
+    if awk -v a="$recall" -v b="$best_recall" 'BEGIN {exit !(a >= b)}'; then best=$weights best_recall=$recall; fi
 done
 [ -n "$best" ] || { echo "no snapshot at or after step $min_step in $run/snapshots" >&2; exit 1; }
 echo "best: $best (RR $best_recall % on the selection set)"
