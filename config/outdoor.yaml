@@ -32,7 +32,7 @@ transformer:
   embedding_dim: 16                # width of the geometric embeddings r (self and cross; a bottleneck, then W_P / W^R)
 cross_geometry:
   num_neighbors: 10                # k neighbours for the local covariance
-  angle_neighbors: 10              # k_a nearest of them in the cross-angle maximum (paper: all k; 3 costs 30 % less)
+  angle_neighbors: 10              # k_a nearest of them in the cross-angle maximum (paper: all k; 3: transformer ~12 % faster, other weights)
   neighbor_radius: 14.4            # ball radius r (m)
   alpha_init: 1.0                  # weight of the normal term in the intra-cloud cost (learnable, > 0)
   sigma_rho_init: 0.2              # learnable distance-embedding scale (> 0)
