@@ -57,6 +57,28 @@ SUMMARY = "SUMMARY "
 
 
 @dataclass
+class MethodFigures:
+    """Median figures of one registrar on one pair."""
+
+    stages: dict[str, float]
+    wall: float
+    cpu: float
+    peak_rss: float
+    status: str
+    errors: tuple[float, float]
+
+    @classmethod
+    def from_runs(cls, runs: list[tuple[RegistrationResult, float, float, float]], stage_keys: tuple[str, ...],
+                  truth: Any) -> "MethodFigures":
+        """Medians over the ``timed`` runs of one registrar; status and errors of its last run."""
+        last = runs[-1][0]
+        return cls(stages=median_dict([r[0].timings for r in runs], stage_keys),
+                   wall=statistics.median(r[1] for r in runs), cpu=statistics.median(r[2] for r in runs),
+                   peak_rss=max(r[3] for r in runs),
+                   status=last.status if last.success else f"failed: {last.reason}", errors=errors(last, truth))
+
+
+@dataclass
 class PairFigures:
     """Median figures of one pair."""
 
@@ -64,18 +86,8 @@ class PairFigures:
     preset: str
     points: tuple[int, int]
     superpoints: tuple[int, int]
-    flat_stages: dict[str, float]
-    flat_wall: float
-    flat_cpu: float
-    flat_peak_rss: float
-    flat_status: str
-    flat_errors: tuple[float, float]
-    fpfh_stages: dict[str, float]
-    fpfh_wall: float
-    fpfh_cpu: float
-    fpfh_peak_rss: float
-    fpfh_status: str
-    fpfh_errors: tuple[float, float]
+    flat: MethodFigures
+    fpfh: MethodFigures
     transformer_full: float
     transformer_vanilla: float
     trained: bool
@@ -83,7 +95,7 @@ class PairFigures:
     @property
     def ratio(self) -> float:
         """FLAT / FPFH total wall time."""
-        return self.flat_wall / self.fpfh_wall
+        return self.flat.wall / self.fpfh.wall
 
     @property
     def transformer_ratio(self) -> float:
@@ -181,21 +193,12 @@ class PairBench:
             for _ in range(self.repeats):
                 full.append(timed(lambda: transformer(points_p, points_q, feats_p, feats_q))[1])
                 vanilla.append(timed(lambda: transformer.encode(points_p, points_q, feats_p, feats_q, None))[1])
-        flat_result, fpfh_result = flat_runs[-1][0], fpfh_runs[-1][0]
-        fpfh_keys = tuple(fpfh_result.timings) or ("features", "estimation")
+        fpfh_keys = tuple(fpfh_runs[-1][0].timings) or ("features", "estimation")
         return PairFigures(
             pair=name, preset=self.preset, points=(len(source), len(target)),
             superpoints=(int(points_p.shape[0]), int(points_q.shape[0])),
-            flat_stages=median_dict([r[0].timings for r in flat_runs], FLAT_STAGES),
-            flat_wall=statistics.median(r[1] for r in flat_runs), flat_cpu=statistics.median(r[2] for r in flat_runs),
-            flat_peak_rss=max(r[3] for r in flat_runs),
-            flat_status=flat_result.status if flat_result.success else f"failed: {flat_result.reason}",
-            flat_errors=errors(flat_result, truth),
-            fpfh_stages=median_dict([r[0].timings for r in fpfh_runs], fpfh_keys),
-            fpfh_wall=statistics.median(r[1] for r in fpfh_runs), fpfh_cpu=statistics.median(r[2] for r in fpfh_runs),
-            fpfh_peak_rss=max(r[3] for r in fpfh_runs),
-            fpfh_status=fpfh_result.status if fpfh_result.success else f"failed: {fpfh_result.reason}",
-            fpfh_errors=errors(fpfh_result, truth),
+            flat=MethodFigures.from_runs(flat_runs, FLAT_STAGES, truth),
+            fpfh=MethodFigures.from_runs(fpfh_runs, fpfh_keys, truth),
             transformer_full=statistics.median(full), transformer_vanilla=statistics.median(vanilla),
             trained=self.flat.trained)
 
@@ -207,18 +210,18 @@ def print_tables(figures: list[PairFigures], threads: int) -> None:
           " peak RSS MB | status | RRE deg / RTE m |")
     print("|" + "---|" * (len(FLAT_STAGES) + 9))
     for f in figures:
-        stages = " | ".join(f"{1e3 * f.flat_stages[s]:.0f}" for s in FLAT_STAGES)
+        stages = " | ".join(f"{1e3 * f.flat.stages[s]:.0f}" for s in FLAT_STAGES)
         print(f"| {f.pair} | {f.preset} | {f.points[0]}/{f.points[1]} | {f.superpoints[0]}/{f.superpoints[1]} | "
-              f"{stages} | {1e3 * f.flat_wall:.0f} | {1e3 * f.flat_cpu:.0f} | {f.flat_peak_rss:.0f} | "
-              f"{f.flat_status} | {f.flat_errors[0]:.1f} / {f.flat_errors[1]:.2f} |")
+              f"{stages} | {1e3 * f.flat.wall:.0f} | {1e3 * f.flat.cpu:.0f} | {f.flat.peak_rss:.0f} | "
+              f"{f.flat.status} | {f.flat.errors[0]:.1f} / {f.flat.errors[1]:.2f} |")
     print(f"\n### {threads} thread(s): FLAT against FPFH + RANSAC, and the transformer ablation (wall ms, median)\n")
     print("| pair | FLAT ms | FPFH features ms | FPFH RANSAC ms | FPFH total ms | FPFH CPU ms | FPFH peak RSS MB | "
           "FPFH status | FPFH RRE deg / RTE m | FLAT / FPFH | transformer full ms | vanilla ms | full / vanilla |")
     print("|" + "---|" * 13)
     for f in figures:
-        print(f"| {f.pair} | {1e3 * f.flat_wall:.0f} | {1e3 * f.fpfh_stages.get('features', 0.0):.0f} | "
-              f"{1e3 * f.fpfh_stages.get('estimation', 0.0):.0f} | {1e3 * f.fpfh_wall:.0f} | {1e3 * f.fpfh_cpu:.0f} | "
-              f"{f.fpfh_peak_rss:.0f} | {f.fpfh_status} | {f.fpfh_errors[0]:.1f} / {f.fpfh_errors[1]:.2f} | "
+        print(f"| {f.pair} | {1e3 * f.flat.wall:.0f} | {1e3 * f.fpfh.stages.get('features', 0.0):.0f} | "
+              f"{1e3 * f.fpfh.stages.get('estimation', 0.0):.0f} | {1e3 * f.fpfh.wall:.0f} | {1e3 * f.fpfh.cpu:.0f} | "
+              f"{f.fpfh.peak_rss:.0f} | {f.fpfh.status} | {f.fpfh.errors[0]:.1f} / {f.fpfh.errors[1]:.2f} | "
               f"{f.ratio:.2f} | {1e3 * f.transformer_full:.0f} | {1e3 * f.transformer_vanilla:.0f} | "
               f"{f.transformer_ratio:.2f} |")
 
@@ -233,16 +236,16 @@ def summarise(figures: list[PairFigures], threads: int, baseline_rss: float) -> 
     for preset in dict.fromkeys(f.preset for f in figures):
         group = [f for f in figures if f.preset == preset]
         out[preset] = {"pairs": len(group),
-                       "flat_s": statistics.median(f.flat_wall for f in group),
-                       "flat_cpu_s": statistics.median(f.flat_cpu for f in group),
-                       "fpfh_s": statistics.median(f.fpfh_wall for f in group),
-                       "fpfh_cpu_s": statistics.median(f.fpfh_cpu for f in group),
+                       "flat_s": statistics.median(f.flat.wall for f in group),
+                       "flat_cpu_s": statistics.median(f.flat.cpu for f in group),
+                       "fpfh_s": statistics.median(f.fpfh.wall for f in group),
+                       "fpfh_cpu_s": statistics.median(f.fpfh.cpu for f in group),
                        "ratio": statistics.median(f.ratio for f in group),
                        "worst_ratio": max(f.ratio for f in group),
-                       "flat_peak_rss": max(f.flat_peak_rss for f in group),
-                       "fpfh_peak_rss": max(f.fpfh_peak_rss for f in group),
+                       "flat_peak_rss": max(f.flat.peak_rss for f in group),
+                       "fpfh_peak_rss": max(f.fpfh.peak_rss for f in group),
                        "transformer_ratio": statistics.median(f.transformer_ratio for f in group),
-                       "stages_ms": {s: 1e3 * statistics.median(f.flat_stages[s] for f in group)
+                       "stages_ms": {s: 1e3 * statistics.median(f.flat.stages[s] for f in group)
                                      for s in FLAT_STAGES}}
     return out
 
@@ -265,7 +268,7 @@ def run_child(args: argparse.Namespace) -> int:
         source = np.load(REAL / pair["source"])
         target = np.load(REAL / pair["target"])
         figures.append(benches[preset].measure(pair["id"], source, target, pair["T_target_source"]))
-        print(f"  {pair['id']}: FLAT {figures[-1].flat_wall:.2f} s, FPFH {figures[-1].fpfh_wall:.2f} s",
+        print(f"  {pair['id']}: FLAT {figures[-1].flat.wall:.2f} s, FPFH {figures[-1].fpfh.wall:.2f} s",
               file=sys.stderr, flush=True)
     print_tables(figures, args.child)
     print(SUMMARY + json.dumps(summarise(figures, args.child, baseline_rss)), flush=True)
