@@ -17,7 +17,9 @@ are printed for context only: without trained weights (the default file of the p
 ``--indoor-weights`` / ``--outdoor-weights``) FLAT's transforms are meaningless.
 
 ``--threads 1 2`` (default) runs one child process per thread count, with ``OMP_NUM_THREADS`` set before torch and
-open3d load so that both methods get the same number of threads; ``OMP_WAIT_POLICY=PASSIVE`` keeps idle OpenMP
+open3d load so that both methods get the same number of threads (FLAT uses two by processing the two clouds side by
+side, ``parallel_clouds``, with one PyTorch intra-op thread; at one thread it runs them one after the other; open3d
+does not keep to one thread: its CPU seconds exceed its wall seconds); ``OMP_WAIT_POLICY=PASSIVE`` keeps idle OpenMP
 workers from spinning on the shared cores. The machine is shared: CPU seconds are printed next to wall seconds, and
 the ratios (both sides of the same run) matter more than absolute times. Output: markdown tables.
 
@@ -151,10 +153,10 @@ def median_dict(runs: list[dict[str, float]], keys: tuple[str, ...]) -> dict[str
 class PairBench:
     """The registrars and transformer of one preset, measured on pairs."""
 
-    def __init__(self, preset: str, weights: str | None, fpfh_voxel: float, repeats: int) -> None:
+    def __init__(self, preset: str, weights: str | None, fpfh_voxel: float, repeats: int, threads: int) -> None:
         torch.manual_seed(0)
         self.preset = preset
-        self.flat = FlatRegistrar(preset, weights=weights, device="cpu")
+        self.flat = FlatRegistrar(preset, weights=weights, device="cpu", parallel_clouds=threads >= 2)
         self.fpfh = FpfhRansacRegistrar(voxel_size=fpfh_voxel)
         self.repeats = repeats
         self.warmed = False
@@ -264,7 +266,7 @@ def run_child(args: argparse.Namespace) -> int:
         preset = args.indoor_preset if indoor else args.outdoor_preset
         if preset not in benches:
             benches[preset] = PairBench(preset, args.indoor_weights if indoor else args.outdoor_weights,
-                                        0.05 if indoor else 0.5, args.repeats)
+                                        0.05 if indoor else 0.5, args.repeats, args.child)
         source = np.load(REAL / pair["source"])
         target = np.load(REAL / pair["target"])
         figures.append(benches[preset].measure(pair["id"], source, target, pair["T_target_source"]))

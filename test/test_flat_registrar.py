@@ -38,10 +38,12 @@ MEMORY_LIMIT_BYTES = 1.5 * 2 ** 30
 pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 
-def small_registrar(refine: str = "none", overrides: dict[str, Any] | None = None) -> FlatRegistrar:
+def small_registrar(refine: str = "none", overrides: dict[str, Any] | None = None,
+                    parallel_clouds: bool | None = None) -> FlatRegistrar:
     """An untrained CPU registrar on capped clouds, its random weights seeded so that runs can be compared."""
     torch.manual_seed(0)
-    return FlatRegistrar("indoor", device="cpu", refine=refine, overrides={**SMALL, **(overrides or {})})
+    return FlatRegistrar("indoor", device="cpu", refine=refine, overrides={**SMALL, **(overrides or {})},
+                         parallel_clouds=parallel_clouds)
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +77,8 @@ def test_inference_sees_no_ground_truth(registrar, sim_pair):
     # Neither the registrar nor the network accepts ground truth at inference ...
     assert list(inspect.signature(FlatRegistrar.register).parameters) == ["self", "source", "target",
                                                                           "initial_guess"]
-    assert list(inspect.signature(FLAT.forward).parameters) == ["self", "source", "target", "coarse_pairs", "timer"]
+    assert list(inspect.signature(FLAT.forward).parameters) == ["self", "source", "target", "coarse_pairs", "timer",
+                                                                "runner"]
     # ... the model is in eval mode, and a registration leaves it untouched (no gradient, no parameter change).
     assert not any(module.training for module in registrar.model.modules())
     before = {name: p.detach().clone() for name, p in registrar.model.named_parameters()}
@@ -91,9 +94,14 @@ def test_same_input_and_seed_give_identical_results(registrar, sim_pair):
     np.random.seed(1234)
     again = registrar.register(sim_pair.source, sim_pair.target)
     twin = small_registrar().register(sim_pair.source, sim_pair.target)
+    # The two clouds processed side by side on two threads, or one after the other: the same numbers.
+    parallel, sequential = (small_registrar(parallel_clouds=flag) for flag in (True, False))
+    assert parallel.runner.parallel and not sequential.runner.parallel
+    side_by_side = parallel.register(sim_pair.source, sim_pair.target)
+    one_by_one = sequential.register(sim_pair.source, sim_pair.target)
     assert_valid(first)
     assert len(first.correspondences) > 0
-    for other in (again, twin):
+    for other in (again, twin, side_by_side, one_by_one):
         assert other.status == first.status
         np.testing.assert_array_equal(other.T_target_source, first.T_target_source)
         np.testing.assert_array_equal(other.correspondences.source, first.correspondences.source)

@@ -11,8 +11,9 @@ import torch
 from flat_ros.config import config_value, load_config
 from flat_ros.matching.coarse import CoarseMatcher
 from flat_ros.matching.fine import FineMatcher
-from flat_ros.matching.patches import group_points
+from flat_ros.matching.patches import group_points, trim_patch_padding
 from flat_ros.matching.sinkhorn import LOG_ZERO, DustbinSinkhorn, log_optimal_transport
+from flat_ros.model.local_attention import LocalGeometricSelfAttention
 
 torch.set_num_threads(1)
 
@@ -243,6 +244,35 @@ def test_group_points_rejects_bad_input():
         group_points(np.full((5, 3), np.nan), np.zeros((3, 3)), 4)
     with pytest.raises(ValueError, match="empty"):
         group_points(np.zeros((5, 3)), np.zeros((0, 3)), 4)
+
+
+def test_trimming_the_padding_columns_changes_no_attention_or_match(cfg):
+    rng = np.random.default_rng(8)
+    fine = torch.tensor(rng.uniform(0, 1, (400, 3)), dtype=torch.float32)
+    nodes = torch.cat([fine[:30], torch.full((1, 3), 10.0)])       # the last patch is empty
+    index, mask = group_points(fine, nodes, 64)
+    trimmed_index, trimmed_mask = trim_patch_padding(index, mask)
+    width = int(mask.sum(dim=1).max())
+    assert 1 < width < 64 and trimmed_index.shape == (31, width)
+    assert torch.equal(trimmed_index, index[:, :width]) and not mask[:, width:].any()
+    torch.manual_seed(9)
+    feats = torch.cat([torch.randn(400, 32), torch.zeros(1, 32)])
+    points = torch.cat([fine, torch.zeros(1, 3)])
+    attention = LocalGeometricSelfAttention(32, 4, 0.05)
+    full = attention(points[index], feats[index], mask)
+    short = attention(points[trimmed_index], feats[trimmed_index], trimmed_mask)
+    assert torch.allclose(full[:, :width], short, atol=1e-6)
+    matcher = FineMatcher(cfg["fine_matching"])
+    pairs = torch.tensor([[0, 1], [2, 2], [5, 7], [30, 3]])
+    found = []
+    for table, valid, refined in ((index, mask, full), (trimmed_index, trimmed_mask, short)):
+        p, q = table[pairs[:, 0]], table[pairs[:, 1]]
+        log_assignment = matcher(refined[pairs[:, 0]], refined[pairs[:, 1]], valid[pairs[:, 0]], valid[pairs[:, 1]])
+        found.append(matcher.extract(log_assignment, points[p], points[q], valid[pairs[:, 0]], valid[pairs[:, 1]]))
+    assert len(found[0][0]) > 0
+    for a, b in zip(*found):
+        assert torch.allclose(a.float(), b.float(), atol=1e-5)
+    assert trim_patch_padding(index[:0], mask[:0])[0].shape == (0, 1)
 
 
 # --- fine matching ----------------------------------------------------------------------------------------------

@@ -43,3 +43,14 @@ def group_points(fine_points: torch.Tensor | np.ndarray, superpoints: torch.Tens
     device = superpoints.device if isinstance(superpoints, torch.Tensor) else torch.device("cpu")
     index_tensor = torch.from_numpy(indices).to(device)
     return index_tensor, index_tensor < num_fine
+
+
+def trim_patch_padding(index: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The patch table without its all-padding columns: (Ns, W) with W the size of the largest patch (at least 1).
+
+    Members fill the leading slots of each row (nearest first), so the columns past the widest patch hold only
+    padding. Every consumer masks padding out of its softmaxes, sums and marginals, so dropping those columns
+    changes no value and saves the work on them: indoor patches hold about 15 of K = 64 members on average.
+    """
+    width = max(int(mask.sum(dim=1).max()), 1) if mask.numel() else 1
+    return index[:, :width], mask[:, :width]

@@ -21,6 +21,7 @@ from torch import nn
 from flat_ros.model.cross_geometry import CrossGeometry
 from flat_ros.model.embedding import SinusoidLookup
 from flat_ros.model.self_attention import GeometricAttentionBlock
+from flat_ros.utils.concurrency import SEQUENTIAL, PairRunner
 
 
 class CrossGeometricEmbedding(nn.Module):
@@ -47,14 +48,19 @@ class CrossGeometricEmbedding(nn.Module):
         """The current (positive) scale of the angle term, in degrees."""
         return self.log_sigma_theta.exp()
 
-    def forward(self, geometry: CrossGeometry) -> tuple[torch.Tensor, torch.Tensor]:
-        """Embeddings for P <- Q (rows = P) and for Q <- P (rows = Q)."""
+    def forward(self, geometry: CrossGeometry, runner: PairRunner = SEQUENTIAL) -> tuple[torch.Tensor, torch.Tensor]:
+        """Embeddings for P <- Q (rows = P) and for Q <- P (rows = Q); ``runner`` may compute the two angle terms
+        concurrently."""
         dtype = geometry.similarity.dtype
         distance = self.distance((1.0 - geometry.similarity) / self.sigma_rho.to(dtype))
         sigma_theta = self.sigma_theta.to(dtype)
-        r_pq = distance + self.angle.max_over(torch.rad2deg(geometry.angles_pq) / sigma_theta)
-        r_qp = distance.transpose(0, 1) + self.angle.max_over(torch.rad2deg(geometry.angles_qp) / sigma_theta)
-        return r_pq, r_qp
+        angle_pq, angle_qp = runner.both(self._angle_term, (geometry.angles_pq, sigma_theta),
+                                         (geometry.angles_qp, sigma_theta))
+        return distance + angle_pq, distance.transpose(0, 1) + angle_qp
+
+    def _angle_term(self, angles: torch.Tensor, sigma_theta: torch.Tensor) -> torch.Tensor:
+        """``max_x sinusoid(theta^x / sigma_theta) W^A`` of one direction's (k, rows, cols) angles in radians."""
+        return self.angle.max_over(torch.rad2deg(angles) / sigma_theta)
 
 
 class FullyGeometricCrossAttention(nn.Module):
@@ -67,6 +73,6 @@ class FullyGeometricCrossAttention(nn.Module):
         self.block = GeometricAttentionBlock(hidden_dim, num_heads, embedding_dim)
 
     def forward(self, feats_p: torch.Tensor, feats_q: torch.Tensor, r_pq: torch.Tensor | None,
-                r_qp: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Updated (N, hidden) and (M, hidden) features."""
-        return self.block(feats_p, feats_q, r_pq), self.block(feats_q, feats_p, r_qp)
+                r_qp: torch.Tensor | None, runner: PairRunner = SEQUENTIAL) -> tuple[torch.Tensor, torch.Tensor]:
+        """Updated (N, hidden) and (M, hidden) features (the two directions concurrently if ``runner`` says so)."""
+        return runner.both(self.block, (feats_p, feats_q, r_pq), (feats_q, feats_p, r_qp))

@@ -48,6 +48,8 @@ from typing import Any
 
 import torch
 
+from flat_ros.utils.concurrency import SEQUENTIAL, PairRunner
+
 _SIGN_COS_TOL = 0.05   # |cos(v, p - centroid)| below which the normal fades to zero
 _EIGEN_GAP_TOL = 0.05  # (lambda2 - lambda1) / lambda3 below which the smallest eigenvector is not unique
 _TINY = 1e-12
@@ -278,9 +280,18 @@ def cross_angles(features_a: torch.Tensor, features_b: torch.Tensor, neighbors_a
     return angles
 
 
+def _local_shape(points: torch.Tensor, k: int, radius: float
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One cloud's ball neighbours, their mask, and the eigenvalues and signed normals of its local covariances."""
+    neighbors, mask = ball_neighbors(points, k, radius)
+    eigenvalues, normals = signed_normals(points, local_covariances(points, neighbors, mask))
+    return neighbors, mask, eigenvalues, normals
+
+
 def compute_cross_geometry(points_p: torch.Tensor, points_q: torch.Tensor, alpha: torch.Tensor,
-                           cfg: dict[str, Any]) -> CrossGeometry:
-    """All cross-geometric quantities of the pair (P, Q) for the ``cross_geometry`` config section.
+                           cfg: dict[str, Any], runner: PairRunner = SEQUENTIAL) -> CrossGeometry:
+    """All cross-geometric quantities of the pair (P, Q) for the ``cross_geometry`` config section; ``runner``
+    may compute each cloud's (and each direction's) share concurrently.
 
     Everything is computed in the dtype of ``points_p`` (pass float64 for exact invariance checks); only the
     costs, the plan and the similarity depend on ``alpha`` and carry its gradient.
@@ -295,15 +306,13 @@ def compute_cross_geometry(points_p: torch.Tensor, points_q: torch.Tensor, alpha
         raise ValueError(f"cross_geometry.angle_neighbors must be in [1, num_neighbors = {k}], got {angle_k}")
     points_p, points_q = points_p.detach(), points_q.detach()
     with torch.no_grad():
-        nbr_p, mask_p = ball_neighbors(points_p, k, radius)
-        nbr_q, mask_q = ball_neighbors(points_q, k, radius)
-        evals_p, normals_p = signed_normals(points_p, local_covariances(points_p, nbr_p, mask_p))
-        evals_q, normals_q = signed_normals(points_q, local_covariances(points_q, nbr_q, mask_q))
+        (nbr_p, mask_p, evals_p, normals_p), (nbr_q, mask_q, evals_q, normals_q) = runner.both(
+            _local_shape, (points_p, k, radius), (points_q, k, radius))
         center = torch.cat([evals_p, evals_q], dim=0).mean(dim=0)
         fg_p = eigen_features(points_p, evals_p, center)
         fg_q = eigen_features(points_q, evals_q, center)
-        angles_pq = cross_angles(fg_p, fg_q, nbr_p[:, :angle_k], mask_p[:, :angle_k])
-        angles_qp = cross_angles(fg_q, fg_p, nbr_q[:, :angle_k], mask_q[:, :angle_k])
+        angles_pq, angles_qp = runner.both(cross_angles, (fg_p, fg_q, nbr_p[:, :angle_k], mask_p[:, :angle_k]),
+                                           (fg_q, fg_p, nbr_q[:, :angle_k], mask_q[:, :angle_k]))
     embed_p, embed_q = cost_embedding(points_p, normals_p, alpha), cost_embedding(points_q, normals_q, alpha)
     raw_p, raw_q = squared_distances(embed_p), squared_distances(embed_q)
     scale = torch.maximum(raw_p.detach().max(), raw_q.detach().max()).clamp_min(_TINY)

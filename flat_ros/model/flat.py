@@ -22,11 +22,12 @@ from torch import nn
 from flat_ros.geometry.pyramid import Pyramid
 from flat_ros.matching.coarse import CoarseMatcher
 from flat_ros.matching.fine import FineMatcher
-from flat_ros.matching.patches import group_points
+from flat_ros.matching.patches import group_points, trim_patch_padding
 from flat_ros.model.backbone import KPConvFPN
 from flat_ros.model.cross_geometry import CrossGeometry
 from flat_ros.model.local_attention import LocalGeometricSelfAttention
 from flat_ros.model.transformer import FullGeometricTransformer
+from flat_ros.utils.concurrency import SEQUENTIAL, PairRunner
 from flat_ros.utils.timing import StageTimer
 
 
@@ -40,12 +41,12 @@ class CloudBranch:
     fine_points: torch.Tensor          # (Nf, 3)
     fine_feats: torch.Tensor           # (Nf, fine_dim) decoder output
     fine_overlap: torch.Tensor         # (Nf,) in [0, 1]
-    patch_index: torch.Tensor          # (Ns, K) into fine points, padded with Nf
-    patch_mask: torch.Tensor           # (Ns, K) bool
+    patch_index: torch.Tensor          # (Ns, W) into fine points, padded with Nf; W <= K: the widest patch
+    patch_mask: torch.Tensor           # (Ns, W) bool
     patch_feats: torch.Tensor          # (Ns, K, fine_dim) after local geometric self-attention
 
     def patch_points(self, pairs: torch.Tensor | None = None) -> torch.Tensor:
-        """(Ns, K, 3) coordinates of the patch members (zeros where the mask is False), optionally of ``pairs``."""
+        """(Ns, W, 3) coordinates of the patch members (zeros where the mask is False), optionally of ``pairs``."""
         padded = torch.cat([self.fine_points, self.fine_points.new_zeros((1, 3))], dim=0)
         index = self.patch_index if pairs is None else self.patch_index[pairs]
         return padded[index]
@@ -61,7 +62,7 @@ class FlatOutput:
     coarse_log_assignment: torch.Tensor   # (Ns+1, Ms+1) with dustbins
     coarse_pairs: torch.Tensor            # (B, 2) superpoint indices (source, target) used for fine matching
     coarse_scores: torch.Tensor           # (B,)
-    fine_log_assignment: torch.Tensor     # (B, K+1, K+1)
+    fine_log_assignment: torch.Tensor     # (B, W+1, W+1)
     corr_source: torch.Tensor             # (C, 3) source points of the fine correspondences
     corr_target: torch.Tensor             # (C, 3)
     corr_scores: torch.Tensor             # (C,)
@@ -100,27 +101,25 @@ class FLAT(nn.Module):
                                                         pyramid)
         fine_points = pyramid.points[self.fine_stage]
         superpoints = pyramid.points[-1]
-        index, mask = group_points(fine_points, superpoints, self.patch_size)
+        index, mask = trim_patch_padding(*group_points(fine_points, superpoints, self.patch_size))
         padded_points = torch.cat([fine_points, fine_points.new_zeros((1, 3))], dim=0)
         padded_feats = torch.cat([fine_feats, fine_feats.new_zeros((1, fine_feats.shape[1]))], dim=0)
         patch_feats = self.local_attention(padded_points[index], padded_feats[index], mask)
         return CloudBranch(superpoints, feats, overlap, fine_points, fine_feats, fine_overlap, index, mask,
                            patch_feats)
 
-    def encode_pair(self, source: Pyramid, target: Pyramid,
-                    timer: StageTimer | None = None) -> tuple[CloudBranch, CloudBranch, CrossGeometry, torch.Tensor]:
+    def encode_pair(self, source: Pyramid, target: Pyramid, timer: StageTimer | None = None,
+                    runner: PairRunner = SEQUENTIAL) -> tuple[CloudBranch, CloudBranch, CrossGeometry, torch.Tensor]:
         """Everything up to the coarse assignment: both branches (with patches), the cross geometry, and the
-        (Ns+1, Ms+1) coarse log assignment."""
+        (Ns+1, Ms+1) coarse log assignment. ``runner`` may process the two clouds' halves side by side."""
         timer = timer or StageTimer(source.points[0].device)
         with timer.stage("encoder"):
-            enc_p = self._encode(source)
-            enc_q = self._encode(target)
+            enc_p, enc_q = runner.both(self._encode, (source,), (target,))
         with timer.stage("transformer"):
             feats_p, feats_q, geometry = self.transformer(source.points[-1], target.points[-1], enc_p[-1],
-                                                          enc_q[-1])
+                                                          enc_q[-1], runner)
         with timer.stage("decoder"):
-            branch_p = self._branch(source, enc_p, feats_p)
-            branch_q = self._branch(target, enc_q, feats_q)
+            branch_p, branch_q = runner.both(self._branch, (source, enc_p, feats_p), (target, enc_q, feats_q))
         with timer.stage("matching"):
             log_assignment = self.coarse_matcher(feats_p, feats_q, geometry.eigen_features_p,
                                                  geometry.eigen_features_q)
@@ -128,7 +127,7 @@ class FLAT(nn.Module):
 
     def match_fine(self, branch_p: CloudBranch, branch_q: CloudBranch, coarse_pairs: torch.Tensor
                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Fine optimal transport inside each patch pair; returns the (B, K+1, K+1) log assignment and the
+        """Fine optimal transport inside each patch pair; returns the (B, W+1, W+1) log assignment and the
         correspondences (source points, target points, scores, patch-pair index)."""
         pair_p, pair_q = coarse_pairs[:, 0], coarse_pairs[:, 1]
         fine_log = self.fine_matcher(branch_p.patch_feats[pair_p], branch_q.patch_feats[pair_q],
@@ -138,13 +137,14 @@ class FLAT(nn.Module):
         return (fine_log, *corr)
 
     def forward(self, source: Pyramid, target: Pyramid, coarse_pairs: torch.Tensor | None = None,
-                timer: StageTimer | None = None) -> FlatOutput:
+                timer: StageTimer | None = None, runner: PairRunner = SEQUENTIAL) -> FlatOutput:
         """Correspondences for a pair; ``coarse_pairs`` (B, 2) overrides the predicted superpoint matches.
 
-        ``timer`` collects the seconds spent in the encoder, transformer, decoder and matching stages.
+        ``timer`` collects the seconds spent in the encoder, transformer, decoder and matching stages; ``runner``
+        may run the per-cloud work of the two clouds concurrently (same results).
         """
         timer = timer or StageTimer(source.points[0].device)
-        branch_p, branch_q, geometry, log_assignment = self.encode_pair(source, target, timer)
+        branch_p, branch_q, geometry, log_assignment = self.encode_pair(source, target, timer, runner)
         with timer.stage("matching"):
             if coarse_pairs is None:
                 idx_p, idx_q, scores = self.coarse_matcher.select(log_assignment)

@@ -17,6 +17,7 @@ from torch import nn
 from flat_ros.model.cross_attention import CrossGeometricEmbedding, FullyGeometricCrossAttention
 from flat_ros.model.cross_geometry import CrossGeometry, compute_cross_geometry
 from flat_ros.model.self_attention import GeometricAttentionBlock, GeometricStructureEmbedding
+from flat_ros.utils.concurrency import SEQUENTIAL, PairRunner
 
 BLOCK_KINDS = ("self", "cross")
 
@@ -68,29 +69,29 @@ class FullGeometricTransformer(nn.Module):
             if not torch.isfinite(feats).all():
                 raise ValueError(f"feats_{name} contains NaN or infinite values")
 
-    def forward(self, points_p: torch.Tensor, points_q: torch.Tensor, feats_p: torch.Tensor,
-                feats_q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, CrossGeometry]:
-        """Transformer features (N, hidden), (M, hidden) of the superpoints of P and Q, and the pair's geometry."""
+    def forward(self, points_p: torch.Tensor, points_q: torch.Tensor, feats_p: torch.Tensor, feats_q: torch.Tensor,
+                runner: PairRunner = SEQUENTIAL) -> tuple[torch.Tensor, torch.Tensor, CrossGeometry]:
+        """Transformer features (N, hidden), (M, hidden) of the superpoints of P and Q, and the pair's geometry.
+        ``runner`` may run the two clouds' (or directions') independent halves concurrently."""
         self._check_inputs(points_p, points_q, feats_p, feats_q)
-        geometry = compute_cross_geometry(points_p, points_q, self.alpha, self.cross_geometry_cfg)
-        out_p, out_q = self.encode(points_p, points_q, feats_p, feats_q, geometry)
+        geometry = compute_cross_geometry(points_p, points_q, self.alpha, self.cross_geometry_cfg, runner)
+        out_p, out_q = self.encode(points_p, points_q, feats_p, feats_q, geometry, runner)
         return out_p, out_q, geometry
 
     def encode(self, points_p: torch.Tensor, points_q: torch.Tensor, feats_p: torch.Tensor, feats_q: torch.Tensor,
-               geometry: CrossGeometry | None) -> tuple[torch.Tensor, torch.Tensor]:
+               geometry: CrossGeometry | None, runner: PairRunner = SEQUENTIAL) -> tuple[torch.Tensor, torch.Tensor]:
         """The blocks on given geometry; ``geometry=None`` runs the cross blocks as vanilla cross-attention (no r_ij),
         the ablation of FLAT's contribution."""
         self._check_inputs(points_p, points_q, feats_p, feats_q)
         dtype = feats_p.dtype
-        r_p = self.self_embedding(points_p).to(dtype)
-        r_q = self.self_embedding(points_q).to(dtype)
+        r_p, r_q = (r.to(dtype) for r in runner.both(self.self_embedding, (points_p,), (points_q,)))
         r_pq = r_qp = None
         if geometry is not None:
-            r_pq, r_qp = (r.to(dtype) for r in self.cross_embedding(geometry))
+            r_pq, r_qp = (r.to(dtype) for r in self.cross_embedding(geometry, runner))
         x_p, x_q = self.input_proj(feats_p), self.input_proj(feats_q)
         for block in self.blocks:
             if isinstance(block, FullyGeometricCrossAttention):
-                x_p, x_q = block(x_p, x_q, r_pq, r_qp)
+                x_p, x_q = block(x_p, x_q, r_pq, r_qp, runner)
             else:
-                x_p, x_q = block(x_p, x_p, r_p), block(x_q, x_q, r_q)
+                x_p, x_q = runner.both(block, (x_p, x_p, r_p), (x_q, x_q, r_q))
         return self.output_proj(x_p), self.output_proj(x_q)

@@ -19,6 +19,7 @@ from flat_ros.registration.estimation import estimate_transform
 from flat_ros.registration.refine import refine
 from flat_ros.registration.result import Correspondences, RegistrationResult
 from flat_ros.registration.validation import InvalidCloudError, clean_cloud, degeneracy
+from flat_ros.utils.concurrency import PairRunner, intra_op_threads, usable_cores
 from flat_ros.utils.timing import StageTimer
 
 LOG = logging.getLogger(__name__)
@@ -62,7 +63,10 @@ class FlatRegistrar:
     name = "flat"
 
     def __init__(self, preset: str = "indoor", weights: str | Path | None = None, device: str = "auto",
-                 refine: str = "none", overrides: dict[str, Any] | None = None, seed: int = 0) -> None:
+                 refine: str = "none", overrides: dict[str, Any] | None = None, seed: int = 0,
+                 parallel_clouds: bool | None = None) -> None:
+        """``parallel_clouds``: process the two clouds side by side on two CPU threads, PyTorch's intra-op threads
+        set to one meanwhile (same results; None = on a CPU device with at least two usable cores)."""
         if refine not in REFINE_METHODS:
             raise ValueError(f"unknown refinement '{refine}'; choose one of {', '.join(REFINE_METHODS)}")
         self.cfg = load_config(preset, overrides)
@@ -70,6 +74,9 @@ class FlatRegistrar:
         self.seed = seed
         self.torch_device = select_device(device)
         self.device = str(self.torch_device)
+        if parallel_clouds is None:
+            parallel_clouds = self.torch_device.type == "cpu" and usable_cores() >= 2
+        self.runner = PairRunner(parallel=parallel_clouds)
         self.model = FLAT(self.cfg)
         path = resolve_weights(self.cfg, weights)
         self.weights_path = path
@@ -105,6 +112,17 @@ class FlatRegistrar:
                                     f"voxelisation at {pre['voxel_size']} m, at least {pre['min_points']} needed")
         return cloud
 
+    def _cloud_pyramid(self, points: np.ndarray, name: str, warnings: list[str]) -> tuple[np.ndarray, Pyramid]:
+        """One input cloud validated, voxelised and turned into its pyramid: (cleaned cloud, pyramid)."""
+        cloud = clean_cloud(points, name, int(self.cfg["preprocessing"]["min_points"]))
+        kind = degeneracy(cloud)
+        if kind:
+            raise InvalidCloudError("degenerate", f"{name} cloud is degenerate ({kind}): the relative pose is not "
+                                    "observable")
+        pyramid = self._pyramid(self._prepare(cloud, name, warnings))
+        _check_superpoints(pyramid, name)
+        return cloud, pyramid
+
     def register(self, source: np.ndarray, target: np.ndarray,
                  initial_guess: np.ndarray | None = None) -> RegistrationResult:
         """Estimate T_target_source.
@@ -114,30 +132,21 @@ class FlatRegistrar:
         """
         timer = StageTimer(self.torch_device)
         warnings = [] if self.trained else [UNTRAINED_WARNING]
-        min_points = int(self.cfg["preprocessing"]["min_points"])
+        source_warnings: list[str] = []
+        target_warnings: list[str] = []
         try:
             with timer.stage("preprocessing"):
-                src = clean_cloud(source, "source", min_points)
-                tgt = clean_cloud(target, "target", min_points)
-                for label, cloud in (("source", src), ("target", tgt)):
-                    kind = degeneracy(cloud)
-                    if kind:
-                        raise InvalidCloudError("degenerate", f"{label} cloud is degenerate ({kind}): the "
-                                                "relative pose is not observable")
-                src_down = self._prepare(src, "source", warnings)
-                tgt_down = self._prepare(tgt, "target", warnings)
-                pyr_src = self._pyramid(src_down)
-                pyr_tgt = self._pyramid(tgt_down)
-                _check_superpoints(pyr_src, "source")
-                _check_superpoints(pyr_tgt, "target")
+                (src, pyr_src), (tgt, pyr_tgt) = self.runner.both(
+                    self._cloud_pyramid, (source, "source", source_warnings), (target, "target", target_warnings))
         except InvalidCloudError as error:
             result = RegistrationResult.failed(str(error), self.name, self.device, timer.seconds,
                                                num_source_points=_num_rows(source),
                                                num_target_points=_num_rows(target))
-            result.warnings = warnings
+            result.warnings = warnings + source_warnings + target_warnings
             return result
-        with torch.inference_mode():
-            output = self.model(pyr_src, pyr_tgt, timer=timer)
+        warnings += source_warnings + target_warnings
+        with torch.inference_mode(), intra_op_threads(1 if self.runner.parallel else None):
+            output = self.model(pyr_src, pyr_tgt, timer=timer, runner=self.runner)
         corr = Correspondences(output.corr_source.double().cpu().numpy(), output.corr_target.double().cpu().numpy(),
                                output.corr_scores.double().cpu().numpy())
         patch = output.corr_patch.cpu().numpy()
