@@ -41,6 +41,16 @@ def test_worker_inherits_the_callers_inference_and_grad_mode():
     runner.close()
 
 
+def test_nested_calls_do_not_deadlock():
+    runner = PairRunner(parallel=True)
+
+    def outer(tag: str) -> tuple[str, str]:
+        return runner.both(lambda x: tag + x, ("1",), ("2",))
+
+    assert runner.both(outer, ("a",), ("b",)) == (("a1", "a2"), ("b1", "b2"))
+    runner.close()
+
+
 @pytest.mark.parametrize("failing", ["a", "b"])
 def test_an_error_of_either_half_reaches_the_caller(failing):
     runner = PairRunner(parallel=True)

@@ -14,6 +14,7 @@ thread-local in PyTorch). The results are the same either way: only the order of
 from __future__ import annotations
 
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor, wait
 from contextlib import contextmanager
 from typing import Any, Callable, Iterator, Sequence, TypeVar
@@ -37,14 +38,17 @@ class PairRunner:
     def __init__(self, parallel: bool = False) -> None:
         self.parallel = bool(parallel)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="flat-pair") if self.parallel else None
+        self._local = threading.local()
 
     def both(self, fn: Callable[..., Result], args_a: Sequence[Any], args_b: Sequence[Any]) -> tuple[Result, Result]:
-        """The two calls' results, in order; an exception of either call is raised here."""
-        if self._pool is None:
+        """The two calls' results, in order; an exception of either call is raised here. A ``both`` nested inside
+        a call that already runs on the worker runs sequentially (the one worker cannot wait on itself)."""
+        if self._pool is None or getattr(self._local, "on_worker", False):
             return fn(*args_a), fn(*args_b)
         grad, inference = torch.is_grad_enabled(), torch.is_inference_mode_enabled()
 
         def second() -> Result:
+            self._local.on_worker = True
             with torch.inference_mode(inference), torch.set_grad_enabled(grad):
                 return fn(*args_b)
 
