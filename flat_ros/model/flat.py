@@ -43,7 +43,7 @@ class CloudBranch:
     fine_overlap: torch.Tensor         # (Nf,) in [0, 1]
     patch_index: torch.Tensor          # (Ns, W) into fine points, padded with Nf; W <= K: the widest patch
     patch_mask: torch.Tensor           # (Ns, W) bool
-    patch_feats: torch.Tensor          # (Ns, K, fine_dim) after local geometric self-attention
+    patch_feats: torch.Tensor          # (Ns, W, fine_dim) after local geometric self-attention
 
     def patch_points(self, pairs: torch.Tensor | None = None) -> torch.Tensor:
         """(Ns, W, 3) coordinates of the patch members (zeros where the mask is False), optionally of ``pairs``."""
