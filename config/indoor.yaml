@@ -43,7 +43,7 @@ cross_geometry:
 coarse_matching:
   eta: 0.1                         # weight of the eigen-feature term in the coarse cost
   sinkhorn_iterations: 100
-  tau_c: 0.15                      # keep MNN pairs with score >= tau_c
+  tau_c: 0.05                      # keep MNN pairs with score >= tau_c (chosen on the selection set: model card)
   max_correspondences: 256         # cap on coarse pairs (highest scores)
   min_correspondences: 3           # fall back to top-k when fewer pass tau_c
   temperature_init: 0.1            # scores = -C / temperature (learnable, > 0)
@@ -59,7 +59,7 @@ fine_matching:
   temperature: 0.1                 # fixed temperature of unit_distance
   dustbin_init: -7.5               # dustbin score: break-even distance 0.75, between the circle margins
 estimation:
-  method: lgr                      # lgr (local-to-global) or ransac
+  method: ransac                   # lgr (local-to-global) or ransac; ransac registers more pairs with these weights
   acceptance_radius: 0.1           # inlier threshold (m)
   lgr_rounds: 5
   lgr_min_correspondences: 3

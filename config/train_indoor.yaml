@@ -12,7 +12,7 @@ data:
   data_dir: null
   num_workers: 1
   augment: true
-  augment_max_rotation_deg: 180  # largest random rotation of one cloud (the paper: full rotation)
+  augment_max_rotation_deg: 0    # the paper: 180 (full rotation), kept in train_indoor_paper.yaml; see the model card
 optim:
   lr: 5.0e-4                      # higher than GeoTransformer's 1e-4: the CPU budget allows few steps
   weight_decay: 1.0e-6
