@@ -45,8 +45,6 @@ from typing import Any, Callable  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from flat_ros.geometry.preprocess import preprocess_cloud  # noqa: E402
-from flat_ros.geometry.pyramid import build_pyramid  # noqa: E402
 from flat_ros.geometry.transforms import rotation_error_deg, translation_error  # noqa: E402
 from flat_ros.registration.baseline import FpfhRansacRegistrar  # noqa: E402
 from flat_ros.registration.flat_registrar import FlatRegistrar  # noqa: E402
@@ -163,17 +161,12 @@ class PairBench:
 
     def transformer_inputs(self, source: Any, target: Any) -> tuple[Any, ...]:
         """Superpoints and encoder features of both clouds, prepared as FlatRegistrar prepares them."""
-        cfg = self.flat.cfg
-        pre = cfg["preprocessing"]
         out = []
-        for cloud in (source, target):
-            points = preprocess_cloud(cloud, float(pre["voxel_size"]), int(pre["max_points"]),
-                                      tuple(pre["range_crop"]) if pre.get("range_crop") else None, seed=0)
-            pyramid = build_pyramid(points, float(pre["voxel_size"]), int(pre["num_stages"]),
-                                    float(pre["radius_factor"]), list(pre["neighbor_limits"]))
-            ones = torch.ones(len(points), int(cfg["backbone"]["input_dim"]))
+        for cloud, name in ((source, "source"), (target, "target")):
+            _, pyramid = self.flat.cloud_pyramid(cloud, name, [])
             with torch.inference_mode():
-                feats = self.flat.model.backbone.encode(ones, pyramid)[-1]
+                feats = self.flat.model.backbone.encode(
+                    torch.ones(len(pyramid.points[0]), int(self.flat.cfg["backbone"]["input_dim"])), pyramid)[-1]
             out.append((pyramid.points[-1], feats))
         return out[0][0], out[1][0], out[0][1], out[1][1]
 

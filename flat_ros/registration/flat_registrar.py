@@ -112,8 +112,9 @@ class FlatRegistrar:
                                     f"voxelisation at {pre['voxel_size']} m, at least {pre['min_points']} needed")
         return cloud
 
-    def _cloud_pyramid(self, points: np.ndarray, name: str, warnings: list[str]) -> tuple[np.ndarray, Pyramid]:
-        """One input cloud validated, voxelised and turned into its pyramid: (cleaned cloud, pyramid)."""
+    def cloud_pyramid(self, points: np.ndarray, name: str, warnings: list[str]) -> tuple[np.ndarray, Pyramid]:
+        """One input cloud validated, voxelised and turned into its pyramid, exactly as ``register`` prepares it:
+        (cleaned cloud, pyramid on the registrar's device); notes such as a point cap go to ``warnings``."""
         cloud = clean_cloud(points, name, int(self.cfg["preprocessing"]["min_points"]))
         kind = degeneracy(cloud)
         if kind:
@@ -137,7 +138,7 @@ class FlatRegistrar:
         try:
             with timer.stage("preprocessing"):
                 (src, pyr_src), (tgt, pyr_tgt) = self.runner.both(
-                    self._cloud_pyramid, (source, "source", source_warnings), (target, "target", target_warnings))
+                    self.cloud_pyramid, (source, "source", source_warnings), (target, "target", target_warnings))
         except InvalidCloudError as error:
             result = RegistrationResult.failed(str(error), self.name, self.device, timer.seconds,
                                                num_source_points=_num_rows(source),
