@@ -9,7 +9,7 @@ Rows (median of ``--repeats`` runs after one warm-up, wall ms):
 - point-to-node grouping of 8000 points onto 400 superpoints (KD-tree) against a dense ``cdist`` + ``argmin``
   alone, and at LiDAR size (120 000 onto 3000, where the dense matrix would not fit);
 - local-to-global registration on 16 000 correspondences (250 patch pairs, half of them outliers) against
-  open3d's correspondence RANSAC;
+  open3d's correspondence RANSAC, and the seeded (repeatable) RANSAC against open3d's on the same input;
 - KISS-ICP refinement on a real indoor pair against open3d point-to-plane ICP (skipped without the real data).
 
 Run: ``.venv/bin/python benchmarks/bench_matching.py [--threads 2] [--repeats 5]``
@@ -32,7 +32,7 @@ from flat_ros.matching.fine import FineMatcher
 from flat_ros.matching.patches import group_points
 from flat_ros.matching.sinkhorn import log_optimal_transport
 from flat_ros.registration.lgr import local_to_global
-from flat_ros.registration.ransac import ransac_correspondences
+from flat_ros.registration.ransac import ransac_correspondences, seeded_ransac_correspondences
 from flat_ros.registration.refine import refine
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
@@ -112,6 +112,10 @@ def bench_estimation(rng: np.random.Generator, repeats: int) -> None:
     pair_index, scores = np.arange(count) // per_pair, rng.uniform(0.1, 1, count)
     row(f"LGR {count} corr, {count // per_pair} pairs, 50% out",
         median_ms(lambda: local_to_global(source, target, scores, pair_index, 0.1, 5, 3), repeats),
+        median_ms(lambda: ransac_correspondences(source, target, 0.05, 50000, 0.999), repeats),
+        "open3d corr. RANSAC")
+    row(f"seeded RANSAC {count} corr, 50% out",
+        median_ms(lambda: seeded_ransac_correspondences(source, target, 0.05, 50000, 0.999), repeats),
         median_ms(lambda: ransac_correspondences(source, target, 0.05, 50000, 0.999), repeats),
         "open3d corr. RANSAC")
 

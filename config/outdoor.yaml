@@ -59,7 +59,7 @@ fine_matching:
   temperature: 0.1                 # fixed temperature of unit_distance
   dustbin_init: -7.5               # dustbin score: break-even distance 0.75, between the circle margins
 estimation:
-  method: ransac                   # lgr (local-to-global) or ransac; ransac on the top 500 registers more pairs with these weights
+  method: seeded_ransac            # lgr, ransac (open3d's; not repeatable) or seeded_ransac; RANSAC on the top 500 registers more pairs with these weights
   acceptance_radius: 0.6           # inlier threshold (m)
   lgr_rounds: 5
   lgr_min_correspondences: 3

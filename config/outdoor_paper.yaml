@@ -58,7 +58,7 @@ fine_matching:
   temperature: 0.1                 # fixed temperature of unit_distance
   dustbin_init: -7.5               # dustbin score: break-even distance 0.75, between the circle margins
 estimation:
-  method: lgr                      # lgr (local-to-global) or ransac
+  method: lgr                      # lgr (local-to-global), ransac (open3d's; not repeatable) or seeded_ransac
   acceptance_radius: 0.6           # inlier threshold (m)
   lgr_rounds: 5
   lgr_min_correspondences: 3

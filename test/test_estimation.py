@@ -3,6 +3,7 @@ refinement with its Gauss-Newton covariance."""
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import open3d as o3d
@@ -15,7 +16,7 @@ from flat_ros.geometry.transforms import (apply_transform, axis_angle_to_matrix,
 from flat_ros.registration.estimation import estimate_transform
 from flat_ros.registration.lgr import local_to_global
 from flat_ros.registration.procrustes import weighted_procrustes
-from flat_ros.registration.ransac import ransac_correspondences
+from flat_ros.registration.ransac import ransac_correspondences, samples_needed, seeded_ransac_correspondences
 from flat_ros.registration.refine import gauss_newton_covariance, refine
 from flat_ros.registration.result import COVARIANCE_CAP, COVARIANCE_FLOOR, Correspondences
 
@@ -139,25 +140,53 @@ def test_lgr_without_patch_pairs_uses_all_correspondences_and_rejects_too_few():
         local_to_global(source, source, np.ones(10), np.zeros(9), 0.05, 2, 3)
 
 
-def test_ransac_recovers_the_transform_with_half_outliers():
+@pytest.mark.parametrize("ransac", [ransac_correspondences, seeded_ransac_correspondences])
+def test_ransac_recovers_the_transform_with_half_outliers(ransac):
     rng = np.random.default_rng(5)
     T = _random_transform(rng)
     source = rng.uniform(-2, 2, size=(400, 3))
     target = apply_transform(T, source) + rng.normal(scale=0.005, size=(400, 3))
     outlier = rng.permutation(400) < 200
     target[outlier] = rng.uniform(-4, 4, size=(200, 3)) + T[:3, 3]
-    estimate, inliers = ransac_correspondences(source, target, distance=0.05, max_iterations=50000,
-                                               confidence=0.999, seed=0)
+    estimate, inliers = ransac(source, target, distance=0.05, max_iterations=50000, confidence=0.999, seed=0)
     assert rotation_error_deg(estimate[:3, :3], T[:3, :3]) < 0.5
     assert translation_error(estimate[:3, 3], T[:3, 3]) < 0.02
     assert (inliers == ~outlier).mean() > 0.97
     with pytest.raises(ValueError, match="at least 3"):
-        ransac_correspondences(source[:2], target[:2], 0.05, 100, 0.99)
+        ransac(source[:2], target[:2], 0.05, 100, 0.99)
     with pytest.raises(ValueError, match="confidence"):
-        ransac_correspondences(source, target, 0.05, 100, 1.5)
+        ransac(source, target, 0.05, 100, 1.5)
 
 
-def test_ransac_on_the_best_scored_correspondences():
+def test_seeded_ransac_is_a_function_of_its_input_and_seed():
+    # 8 % inliers among 3 000 matches, 2 000 samples: too few to be sure of an all-inlier sample, so the result
+    # depends on which samples are drawn. The same seed gives the same samples, whatever the global RNG state.
+    rng = np.random.default_rng(8)
+    T = _random_transform(rng)
+    source = rng.uniform(-2, 2, size=(3000, 3))
+    target = rng.uniform(-4, 4, size=(3000, 3))
+    target[:240] = apply_transform(T, source[:240])
+    runs = {}
+    for seed in (0, 0, 1, 2, 3):
+        np.random.seed(seed + 100)
+        runs.setdefault(seed, []).append(seeded_ransac_correspondences(source, target, 0.05, 2000, 0.999, seed))
+    (T_a, inl_a), (T_b, inl_b) = runs[0]
+    np.testing.assert_array_equal(T_a, T_b)
+    np.testing.assert_array_equal(inl_a, inl_b)
+    distinct = {np.round(estimate, 9).tobytes() for seed in (1, 2, 3) for estimate, _ in runs[seed]}
+    assert len(distinct | {np.round(T_a, 9).tobytes()}) > 1           # other seeds, other samples
+
+
+def test_seeded_ransac_stopping_rule_is_open3ds():
+    # samples needed for an all-inlier 3-sample with the given confidence: log(1 - c) / log(1 - w^3)
+    assert samples_needed(1.0, 0.999) == 1.0
+    assert samples_needed(0.0, 0.999) == math.inf
+    assert samples_needed(0.5, 0.999) == pytest.approx(math.log(0.001) / math.log(1 - 0.125))
+    assert samples_needed(0.1, 0.999) == pytest.approx(6904.3, abs=0.1)
+
+
+@pytest.mark.parametrize("method", ["ransac", "seeded_ransac"])
+def test_ransac_on_the_best_scored_correspondences(method):
     # 100 well-scored true matches and 300 poorly scored ones that agree on ANOTHER transform: RANSAC on all of
     # them finds the larger, wrong consensus; on the top 100 by score it finds the truth. Inliers cover all 400.
     rng = np.random.default_rng(6)
@@ -167,7 +196,7 @@ def test_ransac_on_the_best_scored_correspondences():
     scores = np.concatenate([rng.uniform(0.6, 1.0, 100), rng.uniform(0.0, 0.5, 300)])
     order = rng.permutation(400)
     corr = Correspondences(source[order], target[order], scores[order])
-    cfg = {**load_config("indoor")["estimation"], "method": "ransac"}
+    cfg = {**load_config("indoor")["estimation"], "method": method}
     results = {}
     for top_k in (0, 100):
         T, inliers, rmse = estimate_transform(corr, np.zeros(400, dtype=np.int64), {**cfg, "ransac_top_k": top_k})

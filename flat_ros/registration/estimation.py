@@ -1,5 +1,7 @@
 """Robust transform estimation from learned correspondences: the two estimators of FLAT_SPEC item 9 behind one
-call, so the registrar, validation and benchmarks pick them by the preset's ``estimation.method``."""
+call, so the registrar, validation and benchmarks pick them by the preset's ``estimation.method``: ``lgr``,
+``ransac`` (open3d's, the paper's) or ``seeded_ransac`` (the same RANSAC, repeatable: see
+:mod:`flat_ros.registration.ransac`)."""
 from __future__ import annotations
 
 from typing import Any
@@ -7,10 +9,10 @@ from typing import Any
 import numpy as np
 
 from flat_ros.registration.lgr import local_to_global
-from flat_ros.registration.ransac import ransac_correspondences
+from flat_ros.registration.ransac import ransac_correspondences, seeded_ransac_correspondences
 from flat_ros.registration.result import Correspondences
 
-ESTIMATORS = ("lgr", "ransac")
+ESTIMATORS = ("lgr", "ransac", "seeded_ransac")
 
 
 def estimate_transform(corr: Correspondences, patch_index: np.ndarray, cfg: dict[str, Any],
@@ -29,7 +31,7 @@ def estimate_transform(corr: Correspondences, patch_index: np.ndarray, cfg: dict
                                      float(cfg["acceptance_radius"]), int(cfg["lgr_rounds"]),
                                      int(cfg["lgr_min_correspondences"]))
     else:
-        T, inliers = _ransac(corr, cfg, seed)
+        T, inliers = _ransac(corr, cfg, seed, seeded=method == "seeded_ransac")
     inliers = np.asarray(inliers, dtype=bool)
     if inliers.sum() < 3 or not np.isfinite(T).all():
         return None
@@ -37,9 +39,10 @@ def estimate_transform(corr: Correspondences, patch_index: np.ndarray, cfg: dict
     return T, inliers, float(np.sqrt(np.mean(residual ** 2)))
 
 
-def _ransac(corr: Correspondences, cfg: dict[str, Any], seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Correspondence RANSAC on the ``ransac_top_k`` highest-scored correspondences (0: all of them), and the
-    inlier mask of its transform over ALL correspondences (residual below ``ransac_distance``).
+def _ransac(corr: Correspondences, cfg: dict[str, Any], seed: int, seeded: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Correspondence RANSAC (open3d's, or the seeded one) on the ``ransac_top_k`` highest-scored correspondences
+    (0: all of them), and the inlier mask of its transform over ALL correspondences (residual below
+    ``ransac_distance``).
 
     Restricting the hypotheses to the best-scored matches is the paper's sampled protocol (5000 ... 250
     correspondences); with weights trained for a short time it registers more pairs than RANSAC on everything.
@@ -51,7 +54,8 @@ def _ransac(corr: Correspondences, cfg: dict[str, Any], seed: int) -> tuple[np.n
     if 0 < top_k < len(corr):
         keep = np.argsort(-np.asarray(corr.scores), kind="stable")[:top_k]
         source, target = source[keep], target[keep]
-    T, _ = ransac_correspondences(source, target, distance, int(cfg["ransac_max_iterations"]),
-                                  float(cfg["ransac_confidence"]), seed=seed)
+    ransac = seeded_ransac_correspondences if seeded else ransac_correspondences
+    T, _ = ransac(source, target, distance, int(cfg["ransac_max_iterations"]), float(cfg["ransac_confidence"]),
+                  seed=seed)
     residual = np.linalg.norm(corr.source @ T[:3, :3].T + T[:3, 3] - corr.target, axis=1)
     return T, residual < distance

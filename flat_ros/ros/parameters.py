@@ -20,7 +20,7 @@ from flat_ros.registration.factory import METHODS
 
 Value = bool | int | float | str
 REFINEMENTS = ("none", "kiss_icp", "open3d")
-ESTIMATORS = ("", "lgr", "ransac")
+ESTIMATORS = ("", "lgr", "ransac", "seeded_ransac")
 _DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 
 
