@@ -177,6 +177,19 @@ def test_seeded_ransac_is_a_function_of_its_input_and_seed():
     assert len(distinct | {np.round(T_a, 9).tobytes()}) > 1           # other seeds, other samples
 
 
+def test_seeded_ransac_refits_its_winner_on_the_inliers():
+    # noise-free inliers (30 %) among outliers far beyond the threshold: the refit on the winner's inliers is
+    # the exact transform, whichever 3-sample won
+    rng = np.random.default_rng(10)
+    T = _random_transform(rng)
+    source = rng.uniform(-2, 2, size=(600, 3))
+    target = apply_transform(T, source)
+    target[180:] += rng.choice([-1.0, 1.0], size=(420, 3)) * rng.uniform(0.5, 2.0, size=(420, 3))
+    estimate, inliers = seeded_ransac_correspondences(source, target, 0.1, 50000, 0.999, seed=4)
+    assert np.abs(estimate - T).max() < 1e-9
+    np.testing.assert_array_equal(inliers, np.arange(600) < 180)
+
+
 def test_seeded_ransac_stopping_rule_is_open3ds():
     # samples needed for an all-inlier 3-sample with the given confidence: log(1 - c) / log(1 - w^3)
     assert samples_needed(1.0, 0.999) == 1.0

@@ -10,16 +10,20 @@
 * :func:`seeded_ransac_correspondences` - the same sampling, checks and stopping rule, drawn from a numpy
   generator seeded by ``seed`` and evaluated in fixed batches: the same input and seed always give the same
   result, which a robot log can then be replayed against. Hypotheses are scored by MSAC (Torr and Zisserman 2000:
-  the sum of squared residuals truncated at ``distance``, lower is better) instead of the inlier count: on the
-  real LiDAR pairs the count prefers hypotheses that gather a few extra matches at the edge of the threshold
-  (0.3-0.7 degrees off on a clean pair, a wrong solution on a sparse one), MSAC the tight ones (0.0 degrees; the
-  sparse pair right for 11 of 12 seeds, open3d 6 of 12). The presets that use RANSAC use this one.
+  the sum of squared residuals truncated at ``distance``, lower is better) instead of the inlier count, which
+  prefers hypotheses that gather a few extra matches at the edge of the threshold: on a clean real LiDAR pair the
+  count's winners were 0.2-0.7 degrees off and MSAC's 0.0; on a sparse one (71 matches, 13 true) MSAC registered
+  for 11 of 12 seeds, open3d's RANSAC for 8 of 12. The presets that use RANSAC use this one.
 
-Both refit the winner by least squares (Procrustes) on its inliers, which open3d itself does not do.
+Both refit the winner by least squares (Procrustes) on its inliers, which open3d itself does not do: open3d's
+winner once, kept if it keeps as many inliers; the seeded winner up to :data:`LOCAL_ROUNDS` times, each refit kept
+only if it lowers the MSAC cost (on the outdoor selection set this brings the mean rotation error of the seeded
+RANSAC from 0.74 to 0.66 degrees, open3d's 0.89, at the same recall).
 """
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import numpy as np
 import open3d as o3d
@@ -35,6 +39,8 @@ EDGE_LENGTH_RATIO = 0.9
 #: Hypotheses drawn and scored together by the seeded RANSAC: part of its definition (the stopping test runs
 #: between batches), so it is fixed rather than configurable.
 SEEDED_BATCH = 128
+#: Least-squares refits of the seeded RANSAC's winner on its inliers, each kept only if it lowers the MSAC cost.
+LOCAL_ROUNDS = 5
 
 
 def ransac_correspondences(source: np.ndarray | torch.Tensor, target: np.ndarray | torch.Tensor,
@@ -57,7 +63,8 @@ def ransac_correspondences(source: np.ndarray | torch.Tensor, target: np.ndarray
         [o3reg.CorrespondenceCheckerBasedOnEdgeLength(EDGE_LENGTH_RATIO),
          o3reg.CorrespondenceCheckerBasedOnDistance(float(distance))],
         o3reg.RANSACConvergenceCriteria(int(max_iterations), float(confidence)))
-    return _refit(np.asarray(result.transformation, dtype=np.float64), src, tgt, distance)
+    return _refit(np.asarray(result.transformation, dtype=np.float64), src, tgt, distance,
+                  lambda inliers, _: -float(inliers.sum()), rounds=1)
 
 
 def seeded_ransac_correspondences(source: np.ndarray | torch.Tensor, target: np.ndarray | torch.Tensor,
@@ -88,12 +95,13 @@ def seeded_ransac_correspondences(source: np.ndarray | torch.Tensor, target: np.
         if not len(transforms):
             continue
         residuals = _residuals(transforms, src[None], tgt[None])
-        costs = np.square(np.minimum(residuals, distance)).sum(axis=1)
+        costs = _msac_cost(residuals, distance)
         winner = int(np.argmin(costs))
         if costs[winner] < best_cost:
             best_T, best_cost = transforms[winner], float(costs[winner])
             needed = samples_needed(float((residuals[winner] < distance).mean()), confidence)
-    return _refit(best_T, src, tgt, distance)
+    return _refit(best_T, src, tgt, distance, lambda _, residuals: _msac_cost(residuals, distance),
+                  rounds=LOCAL_ROUNDS)
 
 
 def _checked(source: np.ndarray | torch.Tensor, target: np.ndarray | torch.Tensor, distance: float,
@@ -149,18 +157,28 @@ def samples_needed(inlier_ratio: float, confidence: float) -> float:
     return math.log(1.0 - confidence) / math.log(1.0 - p_good)
 
 
-def _refit(transform: np.ndarray, source: np.ndarray, target: np.ndarray, distance: float
-           ) -> tuple[np.ndarray, np.ndarray]:
-    """``transform`` refitted by Procrustes on its inliers when that keeps at least as many, and the inlier mask."""
-    inliers = _inliers(transform, source, target, distance)
-    if inliers.sum() >= 3:
+def _msac_cost(residuals: np.ndarray, distance: float) -> np.ndarray:
+    """MSAC cost of each row of residuals: squared residuals truncated at ``distance``, summed (lower is better)."""
+    return np.square(np.minimum(residuals, distance)).sum(axis=-1)
+
+
+def _refit(transform: np.ndarray, source: np.ndarray, target: np.ndarray, distance: float,
+           cost: Callable[[np.ndarray, np.ndarray], float], rounds: int) -> tuple[np.ndarray, np.ndarray]:
+    """``transform`` refitted by Procrustes on its inliers, up to ``rounds`` times while that does not raise
+    ``cost(inlier mask, residuals)``; the result and its inlier mask."""
+    residuals = _distances(transform, source, target)
+    for _ in range(rounds):
+        inliers = residuals < distance
+        if inliers.sum() < 3:
+            break
         refit = weighted_procrustes(torch.from_numpy(source[inliers]), torch.from_numpy(target[inliers])).numpy()
-        refit_inliers = _inliers(refit, source, target, distance)
-        if refit_inliers.sum() >= inliers.sum():
-            transform, inliers = refit, refit_inliers
-    return transform, inliers
+        refit_residuals = _distances(refit, source, target)
+        if cost(refit_residuals < distance, refit_residuals) > cost(inliers, residuals):
+            break
+        transform, residuals = refit, refit_residuals
+    return transform, residuals < distance
 
 
-def _inliers(transform: np.ndarray, source: np.ndarray, target: np.ndarray, distance: float) -> np.ndarray:
-    """Correspondences that ``transform`` maps within ``distance`` of their partner."""
-    return np.linalg.norm(source @ transform[:3, :3].T + transform[:3, 3] - target, axis=1) < distance
+def _distances(transform: np.ndarray, source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(n,) distances between ``transform`` applied to each source point and its target partner."""
+    return np.linalg.norm(source @ transform[:3, :3].T + transform[:3, 3] - target, axis=1)
