@@ -159,17 +159,17 @@ def test_ransac_recovers_the_transform_with_half_outliers(ransac):
 
 
 def test_seeded_ransac_is_a_function_of_its_input_and_seed():
-    # 8 % inliers among 3 000 matches, 2 000 samples: too few to be sure of an all-inlier sample, so the result
-    # depends on which samples are drawn. The same seed gives the same samples, whatever the global RNG state.
+    # 10 % noisy inliers among 3 000 matches, 1 000 samples: too few to be sure of an all-inlier sample, so the
+    # result depends on which samples are drawn. The same seed gives the same samples, whatever the global RNG state.
     rng = np.random.default_rng(8)
     T = _random_transform(rng)
     source = rng.uniform(-2, 2, size=(3000, 3))
     target = rng.uniform(-4, 4, size=(3000, 3))
-    target[:240] = apply_transform(T, source[:240])
+    target[:300] = apply_transform(T, source[:300]) + rng.normal(scale=0.02, size=(300, 3))
     runs = {}
     for seed in (0, 0, 1, 2, 3):
         np.random.seed(seed + 100)
-        runs.setdefault(seed, []).append(seeded_ransac_correspondences(source, target, 0.05, 2000, 0.999, seed))
+        runs.setdefault(seed, []).append(seeded_ransac_correspondences(source, target, 0.05, 1000, 0.999, seed))
     (T_a, inl_a), (T_b, inl_b) = runs[0]
     np.testing.assert_array_equal(T_a, T_b)
     np.testing.assert_array_equal(inl_a, inl_b)

@@ -53,7 +53,7 @@ def weighted_procrustes(source: torch.Tensor, target: torch.Tensor,
     cross = torch.bmm((w[:, :, None] * src_c).transpose(1, 2), tgt_c)
     u, _, vh = torch.linalg.svd(cross)
     v = vh.transpose(1, 2)
-    sign = torch.det(v @ u.transpose(1, 2))
+    sign = _det3(v @ u.transpose(1, 2))
     fix = torch.diag_embed(torch.stack([torch.ones_like(sign), torch.ones_like(sign), sign], dim=1))
     rotation = v @ fix @ u.transpose(1, 2)
     translation = tgt_centre - torch.einsum("bij,bj->bi", rotation, src_centre)
@@ -64,3 +64,9 @@ def weighted_procrustes(source: torch.Tensor, target: torch.Tensor,
     identity = torch.eye(4, dtype=torch.float64, device=src.device).expand_as(transform)
     transform = torch.where(has_data[:, None, None], transform, identity)
     return transform[0] if unbatched else transform
+
+
+def _det3(matrices: torch.Tensor) -> torch.Tensor:
+    """Determinants of (B, 3, 3) matrices as the triple product of their rows: ``torch.det`` factorises each
+    matrix (LU) and costs about 0.5 ms per small batch on CPU, most of a RANSAC hypothesis batch's time."""
+    return (matrices[:, 0] * torch.linalg.cross(matrices[:, 1], matrices[:, 2], dim=-1)).sum(dim=-1)

@@ -36,9 +36,12 @@ o3reg = o3d.pipelines.registration
 
 #: Edge-length ratio tolerated between the source and target triangles of a sample (open3d's usual 0.9).
 EDGE_LENGTH_RATIO = 0.9
-#: Hypotheses drawn and scored together by the seeded RANSAC: part of its definition (the stopping test runs
-#: between batches), so it is fixed rather than configurable.
-SEEDED_BATCH = 128
+#: Samples drawn and checked together by the seeded RANSAC: part of its definition (the stopping test runs
+#: between batches), so it is fixed rather than configurable. Larger batches mean fewer numpy calls per sample
+#: (1024: 44 ms for 50 000 samples on 462 correspondences, 128: 110 ms; open3d's threaded RANSAC 80 ms).
+SEEDED_BATCH = 1024
+#: Residuals (hypotheses x correspondences) evaluated at once when scoring a batch: about 50 MB of float64.
+SCORE_ENTRIES = 2_000_000
 #: Least-squares refits of the seeded RANSAC's winner on its inliers, each kept only if it lowers the MSAC cost.
 LOCAL_ROUNDS = 5
 
@@ -83,6 +86,7 @@ def seeded_ransac_correspondences(source: np.ndarray | torch.Tensor, target: np.
     rng = np.random.default_rng(int(seed))
     best_T, best_cost, drawn = np.eye(4), math.inf, 0
     needed = float(max_iterations)
+    rows = max(1, SCORE_ENTRIES // n)                  # hypotheses scored per step: bounded memory for large n
     while drawn < min(needed, max_iterations):
         batch = min(SEEDED_BATCH, max_iterations - drawn)
         samples = _distinct_triples(rng, n, batch)
@@ -94,12 +98,12 @@ def seeded_ransac_correspondences(source: np.ndarray | torch.Tensor, target: np.
         transforms = transforms[_residuals(transforms, src[samples], tgt[samples]).max(axis=1) < distance]
         if not len(transforms):
             continue
-        residuals = _residuals(transforms, src[None], tgt[None])
-        costs = _msac_cost(residuals, distance)
+        costs = np.concatenate([_msac_cost(_residuals(transforms[start:start + rows], src[None], tgt[None]),
+                                           distance) for start in range(0, len(transforms), rows)])
         winner = int(np.argmin(costs))
         if costs[winner] < best_cost:
             best_T, best_cost = transforms[winner], float(costs[winner])
-            needed = samples_needed(float((residuals[winner] < distance).mean()), confidence)
+            needed = samples_needed(float((_distances(best_T, src, tgt) < distance).mean()), confidence)
     return _refit(best_T, src, tgt, distance, lambda _, residuals: _msac_cost(residuals, distance),
                   rounds=LOCAL_ROUNDS)
 
