@@ -36,10 +36,13 @@ o3reg = o3d.pipelines.registration
 
 #: Edge-length ratio tolerated between the source and target triangles of a sample (open3d's usual 0.9).
 EDGE_LENGTH_RATIO = 0.9
-#: Samples drawn and checked together by the seeded RANSAC: part of its definition (the stopping test runs
-#: between batches), so it is fixed rather than configurable. Larger batches mean fewer numpy calls per sample
-#: (1024: 44 ms for 50 000 samples on 462 correspondences, 128: 110 ms; open3d's threaded RANSAC 80 ms).
-SEEDED_BATCH = 1024
+#: Samples drawn and checked together by the seeded RANSAC: the first batch, then twice as many each time up to
+#: the largest. Part of its definition (the stopping test runs between batches), so fixed rather than configurable.
+#: Small first batches stop early where most matches are inliers (a few dozen samples suffice, and scoring each
+#: costs a pass over all matches); large later ones mean few numpy calls per sample where they are not (50 000
+#: samples on 462 matches: 44 ms in batches of 1024, 110 ms in batches of 128; open3d's threaded RANSAC 80 ms).
+SEEDED_FIRST_BATCH = 64
+SEEDED_MAX_BATCH = 1024
 #: Residuals (hypotheses x correspondences) evaluated at once when scoring a batch: about 50 MB of float64.
 SCORE_ENTRIES = 2_000_000
 #: Least-squares refits of the seeded RANSAC's winner on its inliers, each kept only if it lowers the MSAC cost.
@@ -75,37 +78,45 @@ def seeded_ransac_correspondences(source: np.ndarray | torch.Tensor, target: np.
                                   ) -> tuple[np.ndarray, np.ndarray]:
     """The contract of :func:`ransac_correspondences`, repeatable: a function of the input and ``seed`` only.
 
-    Samples of 3 distinct correspondences are drawn in batches of :data:`SEEDED_BATCH`; a sample survives when
-    every edge of its source triangle is within :data:`EDGE_LENGTH_RATIO` of the matching target edge and its
-    Procrustes transform maps all 3 within ``distance``. Survivors are scored by their MSAC cost over all
+    Samples of 3 distinct correspondences are drawn in batches (:data:`SEEDED_FIRST_BATCH` doubling up to
+    :data:`SEEDED_MAX_BATCH`); a sample survives when every edge of its source triangle is within
+    :data:`EDGE_LENGTH_RATIO` of the matching target edge and its Procrustes transform maps all 3 within
+    ``distance``. Survivors are scored by their MSAC cost over all
     correspondences, the first best kept. RANSAC stops after ``max_iterations`` samples (pruned ones count, as in
     open3d) or once ``1 - (1 - w^3)^samples >= confidence`` for the inlier ratio w of the best hypothesis so far.
     """
     src, tgt = _checked(source, target, distance, max_iterations, confidence)
-    n = src.shape[0]
     rng = np.random.default_rng(int(seed))
     best_T, best_cost, drawn = np.eye(4), math.inf, 0
-    needed = float(max_iterations)
-    rows = max(1, SCORE_ENTRIES // n)                  # hypotheses scored per step: bounded memory for large n
+    needed, batch = float(max_iterations), SEEDED_FIRST_BATCH
     while drawn < min(needed, max_iterations):
-        batch = min(SEEDED_BATCH, max_iterations - drawn)
-        samples = _distinct_triples(rng, n, batch)
+        batch = min(batch, max_iterations - drawn)
+        candidate = _best_hypothesis(src, tgt, _distinct_triples(rng, len(src), batch), distance)
         drawn += batch
-        samples = samples[_edges_agree(src, tgt, samples)]
-        if not len(samples):
-            continue
-        transforms = weighted_procrustes(torch.from_numpy(src[samples]), torch.from_numpy(tgt[samples])).numpy()
-        transforms = transforms[_residuals(transforms, src[samples], tgt[samples]).max(axis=1) < distance]
-        if not len(transforms):
-            continue
-        costs = np.concatenate([_msac_cost(_residuals(transforms[start:start + rows], src[None], tgt[None]),
-                                           distance) for start in range(0, len(transforms), rows)])
-        winner = int(np.argmin(costs))
-        if costs[winner] < best_cost:
-            best_T, best_cost = transforms[winner], float(costs[winner])
+        batch = min(2 * batch, SEEDED_MAX_BATCH)
+        if candidate is not None and candidate[1] < best_cost:
+            best_T, best_cost = candidate
             needed = samples_needed(float((_distances(best_T, src, tgt) < distance).mean()), confidence)
     return _refit(best_T, src, tgt, distance, lambda _, residuals: _msac_cost(residuals, distance),
                   rounds=LOCAL_ROUNDS)
+
+
+def _best_hypothesis(source: np.ndarray, target: np.ndarray, samples: np.ndarray, distance: float
+                     ) -> tuple[np.ndarray, float] | None:
+    """The transform of the samples that pass both checks with the lowest MSAC cost over all correspondences (the
+    first of equals), and that cost; None when no sample passes."""
+    samples = samples[_edges_agree(source, target, samples)]
+    if not len(samples):
+        return None
+    transforms = weighted_procrustes(torch.from_numpy(source[samples]), torch.from_numpy(target[samples])).numpy()
+    transforms = transforms[_residuals(transforms, source[samples], target[samples]).max(axis=1) < distance]
+    if not len(transforms):
+        return None
+    rows = max(1, SCORE_ENTRIES // len(source))        # hypotheses scored per step: bounded memory for large n
+    costs = np.concatenate([_msac_cost(_residuals(transforms[start:start + rows], source[None], target[None]),
+                                       distance) for start in range(0, len(transforms), rows)])
+    winner = int(np.argmin(costs))
+    return transforms[winner], float(costs[winner])
 
 
 def _checked(source: np.ndarray | torch.Tensor, target: np.ndarray | torch.Tensor, distance: float,
