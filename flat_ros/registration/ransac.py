@@ -18,7 +18,7 @@
 Both refit the winner by least squares (Procrustes) on its inliers, which open3d itself does not do: open3d's
 winner once, kept if it keeps as many inliers; the seeded winner up to :data:`LOCAL_ROUNDS` times, each refit kept
 only if it lowers the MSAC cost. On the synthetic KITTI-protocol test set of the outdoor preset both register
-every pair; the seeded one with a mean error of 0.59 degrees / 0.10 m, open3d's 0.64 degrees / 0.16 m.
+every pair; the seeded one with a mean error of 0.52 degrees / 0.14 m, open3d's 0.64 degrees / 0.16 m.
 """
 from __future__ import annotations
 
