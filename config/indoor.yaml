@@ -43,7 +43,7 @@ cross_geometry:
 coarse_matching:
   eta: 0.1                         # weight of the eigen-feature term in the coarse cost
   sinkhorn_iterations: 100
-  tau_c: 0.05                      # keep MNN pairs with score >= tau_c (chosen on the selection set: model card)
+  tau_c: 0.01                      # keep MNN pairs with score >= tau_c (chosen on the selection set: model card)
   max_correspondences: 256         # cap on coarse pairs (highest scores)
   min_correspondences: 3           # fall back to top-k when fewer pass tau_c
   temperature_init: 0.1            # scores = -C / temperature (learnable, > 0)
