@@ -8,12 +8,13 @@
   samples on several threads from one shared generator, so which samples a run sees depends on the thread
   schedule: on hard inputs two runs on the same data can return different transforms.
 * :func:`seeded_ransac_correspondences` - the same sampling, checks and stopping rule, drawn from a numpy
-  generator seeded by ``seed`` and evaluated in fixed batches: the same input and seed always give the same
-  result, which a robot log can then be replayed against. Hypotheses are scored by MSAC (Torr and Zisserman 2000:
-  the sum of squared residuals truncated at ``distance``, lower is better) instead of the inlier count, which
-  prefers hypotheses that gather a few extra matches at the edge of the threshold: on a clean real LiDAR pair the
-  count's winners were 0.2-0.7 degrees off and MSAC's 0.0; on a sparse one (71 matches, 13 true) MSAC registered
-  for 11 of 12 seeds, open3d's RANSAC for 8 of 12. The presets that use RANSAC use this one.
+  generator seeded by ``seed`` in batches of fixed sizes: the same input and seed always give the same result,
+  which a robot log can then be replayed against. Hypotheses are scored by MSAC (Torr and Zisserman 2000: the sum
+  of squared residuals truncated at ``distance``, lower is better) instead of the inlier count, which prefers
+  hypotheses that gather a few extra matches at the edge of the threshold. On the two real LiDAR pairs (outdoor
+  preset, top 500 matches, 12 seeds each) this one returns 0.02 and 1.24 degrees for every seed; open3d's returns
+  0.02-0.56 degrees on the clean pair and on the sparse one (71 matches, 13 true) registers for 8 of the 12 seeds
+  (up to 13.5 degrees off). The presets that use RANSAC use this one.
 
 Both refit the winner by least squares (Procrustes) on its inliers, which open3d itself does not do: open3d's
 winner once, kept if it keeps as many inliers; the seeded winner up to :data:`LOCAL_ROUNDS` times, each refit kept
@@ -81,9 +82,9 @@ def seeded_ransac_correspondences(source: np.ndarray | torch.Tensor, target: np.
     Samples of 3 distinct correspondences are drawn in batches (:data:`SEEDED_FIRST_BATCH` doubling up to
     :data:`SEEDED_MAX_BATCH`); a sample survives when every edge of its source triangle is within
     :data:`EDGE_LENGTH_RATIO` of the matching target edge and its Procrustes transform maps all 3 within
-    ``distance``. Survivors are scored by their MSAC cost over all
-    correspondences, the first best kept. RANSAC stops after ``max_iterations`` samples (pruned ones count, as in
-    open3d) or once ``1 - (1 - w^3)^samples >= confidence`` for the inlier ratio w of the best hypothesis so far.
+    ``distance``. Survivors are scored by their MSAC cost over all correspondences, the first best kept. RANSAC
+    stops after ``max_iterations`` samples (pruned ones count, as in open3d) or once
+    ``1 - (1 - w^3)^samples >= confidence`` for the inlier ratio w of the best hypothesis so far.
     """
     src, tgt = _checked(source, target, distance, max_iterations, confidence)
     rng = np.random.default_rng(int(seed))
