@@ -192,6 +192,8 @@ def _refit(transform: np.ndarray, source: np.ndarray, target: np.ndarray, distan
         if cost(refit_residuals < distance, refit_residuals) > cost(inliers, residuals):
             break
         transform, residuals = refit, refit_residuals
+        if np.array_equal(residuals < distance, inliers):
+            break                                       # converged: the next refit would repeat this one
     return transform, residuals < distance
 
 
