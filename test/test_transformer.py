@@ -61,17 +61,21 @@ def test_lookup_matches_direct_linear_of_sinusoid():
     assert lookup.max_over(u).shape == (40, 30, 16)
 
 
-def test_lookup_gives_the_same_values_with_and_without_autograd():
-    # inference runs the running maximum in reused buffers; training needs the differentiable path
+def test_lookup_without_autograd_stays_within_its_bound_of_the_differentiable_path():
+    # inference reads the interpolant at the nearest node of an 8x finer table; training needs the interpolation
     torch.manual_seed(3)
     lookup = SinusoidLookup(64, 16, table_size=512)
     u = torch.rand(6, 70, 500) * 20.0            # 35 000 entries: more than one chunk of the running maximum
     with torch.no_grad():
         fast = lookup.max_over(u)
+        rows = lookup.direct(torch.linspace(float(u.min()), float(u.max()), 512))
     sigma = torch.tensor(1.0, requires_grad=True)
     slow = lookup.max_over(u / sigma)
     assert slow.requires_grad and not fast.requires_grad
-    assert torch.equal(fast, slow.detach())
+    bound = (rows[1:] - rows[:-1]).abs().max() / 16
+    error = (fast - slow.detach()).abs().max()
+    assert 0 < error <= bound + 1e-6
+    assert error < 1e-3 * slow.detach().abs().max()
 
 
 def test_lookup_passes_gradient_to_sigma_and_weights():

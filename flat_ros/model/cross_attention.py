@@ -56,7 +56,7 @@ class CrossGeometricEmbedding(nn.Module):
         sigma_theta = self.sigma_theta.to(dtype)
         angle_pq, angle_qp = runner.both(self._angle_term, (geometry.angles_pq, sigma_theta),
                                          (geometry.angles_qp, sigma_theta))
-        return distance + angle_pq, distance.transpose(0, 1) + angle_qp
+        return angle_pq.add_(distance), angle_qp.add_(distance.transpose(0, 1))   # in place: no second N x M x e
 
     def _angle_term(self, angles: torch.Tensor, sigma_theta: torch.Tensor) -> torch.Tensor:
         """``max_x sinusoid(theta^x / sigma_theta) W^A`` of one direction's (k, rows, cols) angles in radians."""

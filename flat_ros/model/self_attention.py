@@ -59,7 +59,8 @@ class GeometricStructureEmbedding(nn.Module):
         with torch.no_grad():
             distances = torch.cdist(points, points)
             angles = triplet_angles(points, self.angle_k)
-        return self.distance(distances / self.sigma_d) + self.angle.max_over(angles / self.sigma_a)
+        # in place: the N x N x width sum is the largest tensor of the embedding (no second one is allocated)
+        return self.angle.max_over(angles / self.sigma_a).add_(self.distance(distances / self.sigma_d))
 
 
 class GeometricAttentionBlock(nn.Module):
