@@ -13,6 +13,7 @@ from flat_ros.geometry.transforms import random_rotation
 from flat_ros.model.cross_geometry import compute_cross_geometry
 from flat_ros.model.embedding import SinusoidLookup, sinusoidal_embedding
 from flat_ros.model.local_attention import LocalGeometricSelfAttention
+from flat_ros.model.self_attention import triplet_angles
 from flat_ros.model.transformer import FullGeometricTransformer
 
 pytestmark = pytest.mark.usefixtures("single_torch_thread")
@@ -48,6 +49,27 @@ def test_sinusoidal_embedding_is_vaswanis():
     torch.testing.assert_close(emb[:, 1::2], torch.cos(x[:, None] * freqs))
     with pytest.raises(ValueError, match="even"):
         sinusoidal_embedding(x, 7)
+
+
+def test_triplet_angles_are_the_angles_at_p_i_between_its_neighbours_and_every_point():
+    rng = np.random.default_rng(7)
+    points = cloud(rng, 40).float()
+    angles = triplet_angles(points, 3).double().numpy()
+    pts = points.double().numpy()
+    dist = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    np.fill_diagonal(dist, np.inf)
+    near = np.argsort(dist, axis=1)[:, :3]
+    for slot in range(3):
+        for i in range(0, 40, 7):
+            to_x = pts[near[i, slot]] - pts[i]
+            to_j = pts - pts[i]
+            cos = to_j @ to_x / np.maximum(np.linalg.norm(to_j, axis=1) * np.linalg.norm(to_x), 1e-300)
+            expected = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+            expected[i] = 0.0                                   # p_j - p_i vanishes
+            np.testing.assert_allclose(angles[slot, i], expected, atol=1e-3)
+    # fewer other points than k: the nearest is repeated; a single other point gives angle 0 to it
+    few = triplet_angles(points[:2], 3)
+    assert few.shape == (3, 2, 2) and torch.equal(few, torch.zeros_like(few))
 
 
 def test_lookup_matches_direct_linear_of_sinusoid():

@@ -25,7 +25,12 @@ from flat_ros.model.embedding import SinusoidLookup
 
 def triplet_angles(points: torch.Tensor, k: int) -> torch.Tensor:
     """(k, N, N) angles in degrees at p_i between ``p_x - p_i`` (x = i's slot-th nearest other point) and
-    ``p_j - p_i``; 0 where either vector vanishes. With fewer than k other points the nearest one is repeated."""
+    ``p_j - p_i``; 0 where either vector vanishes. With fewer than k other points the nearest one is repeated.
+
+    From the float64 Gram matrix of the centred points, one (N, N) slot at a time: the dot product of the two
+    vectors and the norm of their cross product (``|a|^2 |b|^2 - (a . b)^2``) give the angle by ``atan2``, which
+    stays accurate for small angles; nothing of size k x N x N x 3 is formed.
+    """
     n = points.shape[0]
     if n < 2:
         raise ValueError(f"triplet angles need at least 2 points, got {n}")
@@ -34,11 +39,20 @@ def triplet_angles(points: torch.Tensor, k: int) -> torch.Tensor:
     near = dist.topk(min(k, n - 1), dim=1, largest=False).indices                 # (N, k')
     if near.shape[1] < k:
         near = torch.cat([near, near[:, :1].expand(n, k - near.shape[1])], dim=1)
-    to_x = (points[near] - points[:, None, :]).transpose(0, 1)[:, :, None, :]      # (k, N, 1, 3)
-    to_j = (points[None, :, :] - points[:, None, :])[None]                         # (1, N, N, 3)
-    sine = torch.linalg.cross(to_x.expand(-1, -1, n, -1), to_j.expand(k, -1, -1, -1)).norm(dim=-1)
-    cosine = (to_x * to_j).sum(dim=-1)
-    return torch.rad2deg(torch.atan2(sine, cosine))
+    centred = (points - points.mean(dim=0)).double()
+    gram = centred @ centred.T
+    sq = gram.diagonal()
+    to_j_sq = (sq[:, None] - 2.0 * gram + sq[None, :]).clamp_min_(0)              # |p_j - p_i|^2
+    rows = torch.arange(n, device=points.device)
+    angles = points.new_empty((k, n, n))
+    for slot, x in enumerate(near.T):
+        g_xi = gram[x, rows]
+        to_x_sq = (sq[x] - 2.0 * g_xi + sq).clamp_min_(0)                          # |p_x - p_i|^2
+        # <p_x - p_i, p_j - p_i> = G[x, j] - G[i, j] + (G[i, i] - G[x, i])
+        dot = torch.index_select(gram, 0, x).sub_(gram).add_((sq - g_xi)[:, None])
+        sine = torch.addcmul(dot.square().neg_(), to_x_sq[:, None], to_j_sq).clamp_min_(0).sqrt_()
+        angles[slot] = torch.rad2deg(torch.atan2(sine, dot))
+    return angles
 
 
 class GeometricStructureEmbedding(nn.Module):
