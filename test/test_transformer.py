@@ -100,6 +100,35 @@ def test_lookup_without_autograd_stays_within_its_bound_of_the_differentiable_pa
     assert error < 1e-3 * slow.detach().abs().max()
 
 
+def test_lookup_backward_equals_autograd_through_every_slot():
+    # the hand-written backward of the running maximum against autograd over the stacked interpolated slots,
+    # including a repeated slot (masked neighbours repeat the nearest one: exact ties)
+    torch.manual_seed(4)
+    lookup = SinusoidLookup(32, 8, table_size=64).double()
+    base = torch.rand(3, 300, dtype=torch.float64) * 5.0
+    base = torch.cat([base, base[:1]], dim=0)
+    upstream = torch.randn(300, 8, dtype=torch.float64)
+
+    def stacked(u: torch.Tensor) -> torch.Tensor:
+        packed, lo, step = lookup._table(u)
+        pos = (u - lo) / step
+        node = pos.detach().floor().clamp(0, lookup.table_size - 2).long()
+        weight = pos - node.to(pos.dtype)
+        width = packed.shape[1] // 2
+        return torch.stack([packed[node[k], :width] + weight[k, :, None] * packed[node[k], width:]
+                            for k in range(u.shape[0])]).amax(dim=0)
+
+    results = []
+    for evaluate in (stacked, lookup.max_over):
+        lookup.zero_grad()
+        sigma = torch.tensor(0.7, dtype=torch.float64, requires_grad=True)
+        value = evaluate(base / sigma)
+        (value * upstream).sum().backward()
+        results.append((value.detach(), sigma.grad, lookup.linear.weight.grad.clone(), lookup.linear.bias.grad.clone()))
+    for reference, ours in zip(*results):
+        torch.testing.assert_close(ours, reference, rtol=1e-10, atol=1e-12)
+
+
 def test_lookup_passes_gradient_to_sigma_and_weights():
     torch.manual_seed(2)
     lookup = SinusoidLookup(32, 8, table_size=512).double()

@@ -14,6 +14,7 @@ which saves the interpolation arithmetic (see :meth:`SinusoidLookup.max_over`).
 from __future__ import annotations
 
 import math
+from typing import Any, Iterator
 
 import torch
 from torch import nn
@@ -72,12 +73,6 @@ class SinusoidLookup(nn.Module):
         slopes = torch.cat([rows[1:] - rows[:-1], torch.zeros_like(rows[:1])], dim=0)
         return torch.cat([rows, slopes], dim=1), lo, step
 
-    def _positions(self, u: torch.Tensor, lo: float, step: float) -> tuple[torch.Tensor, torch.Tensor]:
-        """Left table node (int64) and interpolation weight (differentiable in ``u``) of every value of ``u``."""
-        pos = (u - lo) / step
-        index = pos.detach().floor().clamp_(0, self.table_size - 2).long()
-        return index, pos - index.to(pos.dtype)
-
     def forward(self, u: torch.Tensor) -> torch.Tensor:
         """``Linear(sinusoid(u))`` for every value of ``u``: shape ``u.shape + (out_dim,)``."""
         return self.max_over(u.unsqueeze(0))
@@ -87,10 +82,11 @@ class SinusoidLookup(nn.Module):
 
         Slot-major input keeps every slot contiguous. The maximum is a running maximum over the k slices of each
         chunk of entries, ``row[a] + w * (row[a+1] - row[a])`` per slice; nothing of size ``k x entries x out_dim``
-        is allocated. With autograd every step is a new tensor so that the gradient reaches the table and ``u``.
-        Without autograd (inference) the interpolant is read at the nearest node of an 8x finer table in reused
-        buffers (:meth:`_running_max_nearest`): 1.7x faster on CPU, and within 1/16 of a table interval's change
-        of the interpolated values.
+        is allocated. With autograd it is :class:`_InterpolatedMax`, whose backward sends each output's gradient to
+        the winning slot's table rows and ``u`` (no graph per chunk and slot). Without autograd (inference) the
+        interpolant is read at the nearest node of an 8x finer table in reused buffers
+        (:meth:`_running_max_nearest`): 1.7x faster on CPU, and within 1/16 of a table interval's change of the
+        interpolated values.
         """
         if u.dim() < 2 or u.shape[0] == 0 or u[0].numel() == 0:
             raise ValueError(f"max_over needs a leading non-empty k dimension and entries, got {tuple(u.shape)}")
@@ -98,28 +94,13 @@ class SinusoidLookup(nn.Module):
         packed, lo, step = self._table(u)
         flat = u.reshape(u.shape[0], -1)
         if torch.is_grad_enabled() and (flat.requires_grad or packed.requires_grad):
-            out = self._running_max_autograd(packed, flat, lo, step)
+            out = _InterpolatedMax.apply(packed, flat, lo, step, self.table_size)
         else:
             out = self._running_max_nearest(packed, flat, lo, step)
         return out.reshape(*u.shape[1:], out.shape[1])
 
-    def _running_max_autograd(self, packed: torch.Tensor, u: torch.Tensor, lo: float, step: float) -> torch.Tensor:
-        """The running maximum of the (k, entries) values ``u`` with out-of-place (differentiable) operations."""
-        index, weight = self._positions(u, lo, step)
-        width = packed.shape[1] // 2
-        out = packed.new_empty((index.shape[1], width))
-        for start in range(0, index.shape[1], _CHUNK_ROWS):
-            stop = start + _CHUNK_ROWS
-            best = None
-            for slot in range(index.shape[0]):
-                rows = torch.index_select(packed, 0, index[slot, start:stop])
-                value = torch.addcmul(rows[:, :width], rows[:, width:], weight[slot, start:stop, None])
-                best = value if best is None else torch.maximum(best, value)
-            out[start:stop] = best
-        return out
-
     def _running_max_nearest(self, packed: torch.Tensor, u: torch.Tensor, lo: float, step: float) -> torch.Tensor:
-        """The running maximum of :meth:`_running_max_autograd` without autograd, on the interpolant sampled at
+        """The running maximum of :class:`_InterpolatedMax` without autograd, on the interpolant sampled at
         ``_REFINEMENT`` nodes per table interval and read at the nearest node: one gather and one maximum per slice
         instead of a gather, an interpolation and a maximum. Every value is within ``max |row[a+1] - row[a]| /
         (2 _REFINEMENT)`` of the interpolated one. Indices are computed per chunk and every intermediate lives in
@@ -154,3 +135,69 @@ class SinusoidLookup(nn.Module):
         frac = torch.arange(_REFINEMENT, device=packed.device, dtype=packed.dtype) / _REFINEMENT
         inner = packed[:-1, None, :width] + frac[None, :, None] * packed[:-1, None, width:]
         return torch.cat([inner.reshape(-1, width), packed[-1:, :width]], dim=0), step / _REFINEMENT
+
+
+class _InterpolatedMax(torch.autograd.Function):
+    """Per channel, the maximum over the k slots of the linearly interpolated table, with a hand-written backward.
+
+    Autograd through a chunked running maximum records one gather, interpolation, maximum and slice per chunk and
+    slot, and its backward fills a full-size zero gradient for every slice: most of a CPU training step. Here the
+    forward runs without a graph; the backward recomputes each slot's values chunk by chunk (bitwise the same as
+    the forward's) and sends each output's gradient to the first slot that attains the maximum, which is the
+    derivative of the maximum wherever it is unique: to the two table rows it interpolated (the packed ``row[a]``
+    and ``slope[a] = row[a+1] - row[a]``, with weights 1 and w) and to its ``u`` through the slope.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, packed: torch.Tensor, u: torch.Tensor, lo: float, step: float, table_size: int
+                ) -> torch.Tensor:
+        pos = (u.detach() - lo) / step
+        index = pos.floor().clamp_(0, table_size - 2).long()
+        weight = pos - index.to(pos.dtype)
+        table = packed.detach()
+        out = table.new_empty((index.shape[1], table.shape[1] // 2))
+        for start, stop, slot, _, value in _slot_values(table, index, weight):
+            best = out[start:stop]
+            if slot == 0:
+                best.copy_(value)
+            else:
+                torch.maximum(best, value, out=best)
+        ctx.save_for_backward(table, index, weight, out.clone())   # callers may add to ``out`` in place
+        ctx.step = step
+        return out
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        table, index, weight, out = ctx.saved_tensors
+        width = table.shape[1] // 2
+        grad_rows, grad_slopes = torch.zeros_like(table[:, :width]), torch.zeros_like(table[:, :width])
+        grad_u = torch.zeros_like(weight) if ctx.needs_input_grad[1] else None
+        claimed = torch.empty(out[:_CHUNK_ROWS].shape, dtype=torch.bool, device=out.device)
+        for start, stop, slot, rows, value in _slot_values(table, index, weight):
+            taken = claimed[:stop - start]
+            if slot == 0:
+                taken.zero_()
+            wins = (value == out[start:stop]).logical_and_(taken.logical_not())
+            taken.logical_or_(wins)
+            share = grad[start:stop] * wins
+            nodes, w = index[slot, start:stop], weight[slot, start:stop, None]
+            grad_rows.index_add_(0, nodes, share)
+            grad_slopes.index_add_(0, nodes, share * w)
+            if grad_u is not None:
+                grad_u[slot, start:stop] = (share * rows[:, width:]).sum(dim=1) / ctx.step
+        grad_table = torch.cat([grad_rows, grad_slopes], dim=1) if ctx.needs_input_grad[0] else None
+        return grad_table, grad_u, None, None, None
+
+
+def _slot_values(table: torch.Tensor, index: torch.Tensor, weight: torch.Tensor
+                 ) -> Iterator[tuple[int, int, int, torch.Tensor, torch.Tensor]]:
+    """(start, stop, slot, packed table rows, interpolated values (stop - start, width)) chunk by chunk, slots in
+    order within a chunk: the one traversal that the forward and the backward of :class:`_InterpolatedMax` share."""
+    width = table.shape[1] // 2
+    slots, entries = index.shape
+    for start in range(0, entries, _CHUNK_ROWS):
+        stop = min(start + _CHUNK_ROWS, entries)
+        for slot in range(slots):
+            rows = torch.index_select(table, 0, index[slot, start:stop])
+            yield (start, stop, slot, rows,
+                   torch.addcmul(rows[:, :width], rows[:, width:], weight[slot, start:stop, None]))
