@@ -130,9 +130,12 @@ def _scaling_potentials(couplings: torch.Tensor, valid: torch.Tensor, valid_rows
     mu, nu = log_mu.exp(), log_nu.exp()
     one = torch.ones((), dtype=kernel.dtype, device=kernel.device)
     v = valid_cols.to(kernel.dtype)
+    # both sums as (1 x L) @ (L x L') batched products, the row sums through a contiguous transposed copy: on a
+    # CPU that is about twice as fast as broadcasting products and sums (and forms no (B, N, M) temporary)
+    kernel_t = kernel.transpose(1, 2).contiguous()
     for _ in range(num_iterations):
-        u = mu / torch.where(valid_rows, (kernel * v[:, None, :]).sum(dim=2), one)
-        v = nu / torch.where(valid_cols, (kernel * u[:, :, None]).sum(dim=1), one)
+        u = mu / torch.where(valid_rows, torch.bmm(v[:, None, :], kernel_t)[:, 0], one)
+        v = nu / torch.where(valid_cols, torch.bmm(u[:, None, :], kernel)[:, 0], one)
     tiny = torch.finfo(kernel.dtype).tiny
     if not (bool(torch.isfinite(u).all()) and bool(torch.isfinite(v).all())
             and bool((u[valid_rows] > tiny).all()) and bool((v[valid_cols] > tiny).all())):
