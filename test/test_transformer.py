@@ -54,7 +54,7 @@ def test_sinusoidal_embedding_is_vaswanis():
 def test_triplet_angles_are_the_angles_at_p_i_between_its_neighbours_and_every_point():
     rng = np.random.default_rng(7)
     points = cloud(rng, 40).float()
-    angles = triplet_angles(points, 3).double().numpy()
+    angles = triplet_angles(points, 3, torch.cdist(points, points)).double().numpy()
     pts = points.double().numpy()
     dist = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
     np.fill_diagonal(dist, np.inf)
@@ -68,7 +68,7 @@ def test_triplet_angles_are_the_angles_at_p_i_between_its_neighbours_and_every_p
             expected[i] = 0.0                                   # p_j - p_i vanishes
             np.testing.assert_allclose(angles[slot, i], expected, atol=1e-3)
     # fewer other points than k: the nearest is repeated; a single other point gives angle 0 to it
-    few = triplet_angles(points[:2], 3)
+    few = triplet_angles(points[:2], 3, torch.cdist(points[:2], points[:2]))
     assert few.shape == (3, 2, 2) and torch.equal(few, torch.zeros_like(few))
 
 

@@ -23,9 +23,11 @@ from torch import nn
 from flat_ros.model.embedding import SinusoidLookup
 
 
-def triplet_angles(points: torch.Tensor, k: int) -> torch.Tensor:
+def triplet_angles(points: torch.Tensor, k: int, distances: torch.Tensor) -> torch.Tensor:
     """(k, N, N) angles in degrees at p_i between ``p_x - p_i`` (x = i's slot-th nearest other point) and
     ``p_j - p_i``; 0 where either vector vanishes. With fewer than k other points the nearest one is repeated.
+    ``distances`` is the (N, N) distance matrix of ``points`` (the embedding's distance term needs it too), which
+    ranks the neighbours.
 
     From the float64 Gram matrix of the centred points, one (N, N) slot at a time: the dot product of the two
     vectors and the norm of their cross product (``|a|^2 |b|^2 - (a . b)^2``) give the angle by ``atan2``, which
@@ -34,8 +36,7 @@ def triplet_angles(points: torch.Tensor, k: int) -> torch.Tensor:
     n = points.shape[0]
     if n < 2:
         raise ValueError(f"triplet angles need at least 2 points, got {n}")
-    dist = torch.cdist(points, points)
-    dist.fill_diagonal_(math.inf)
+    dist = distances.clone().fill_diagonal_(math.inf)
     near = dist.topk(min(k, n - 1), dim=1, largest=False).indices                 # (N, k')
     if near.shape[1] < k:
         near = torch.cat([near, near[:, :1].expand(n, k - near.shape[1])], dim=1)
@@ -72,7 +73,7 @@ class GeometricStructureEmbedding(nn.Module):
         points = points.detach()
         with torch.no_grad():
             distances = torch.cdist(points, points)
-            angles = triplet_angles(points, self.angle_k)
+            angles = triplet_angles(points, self.angle_k, distances)
         # in place: the N x N x width sum is the largest tensor of the embedding (no second one is allocated)
         return self.angle.max_over(angles / self.sigma_a).add_(self.distance(distances / self.sigma_d))
 
