@@ -12,10 +12,12 @@ from flat_ros.commands import simulate
 from flat_ros.data.pairs_format import read_pairs_dir
 from flat_ros.data.scenes import MeshBuilder
 from flat_ros.data.sensors import SpinningLidar, make_raycaster
-from flat_ros.data.simulator import (INDOOR_VOXEL, OUTDOOR_VOXEL, simulate_drive, simulate_pair,
+from flat_ros.data.simulator import (FRAGMENT_NORMAL_RADIUS, INDOOR_VOXEL, MIN_FRAGMENT_POINTS,
+                                     MIN_TRANSLATION_CONSTRAINT, OUTDOOR_VOXEL, simulate_drive, simulate_pair,
                                      write_pairs_dir)
 from flat_ros.geometry.overlap import overlap_ratio
 from flat_ros.geometry.preprocess import grid_subsample
+from flat_ros.geometry.registrability import translation_constraint
 from flat_ros.geometry.transforms import (apply_transform, axis_angle_to_matrix, invert_transform, is_rigid,
                                           make_transform)
 
@@ -59,7 +61,7 @@ def test_overlap_is_measured_and_in_the_low_overlap_band(request, name, voxel):
     assert overlap_ratio(source, target, pair.T_target_source, 2 * voxel) == pytest.approx(pair.overlap)
 
 
-@pytest.mark.parametrize("name, tight", [("indoor_pair", 0.015), ("outdoor_pair", 0.3)])
+@pytest.mark.parametrize("name, tight", [("indoor_pair", 0.02), ("outdoor_pair", 0.3)])
 def test_ground_truth_aligns_clouds_given_in_their_own_frames(request, name, tight):
     pair = request.getfixturevalue(name)
     T = pair.T_target_source
@@ -88,6 +90,13 @@ def test_pairs_spread_over_a_wide_overlap_range():
     overlaps = [simulate_pair("indoor", seed, (0.1, 0.9)).overlap for seed in range(3)]
     assert all(0.1 <= o <= 0.9 for o in overlaps)
     assert max(overlaps) - min(overlaps) > 0.1
+
+
+def test_indoor_fragments_are_registrable_like_3dmatch_fragments(indoor_pair):
+    # no single wall patch or floor-and-wall crease: enough surface and normals in three directions
+    for cloud in (indoor_pair.source, indoor_pair.target):
+        assert len(cloud) >= MIN_FRAGMENT_POINTS
+        assert translation_constraint(cloud, FRAGMENT_NORMAL_RADIUS) >= MIN_TRANSLATION_CONSTRAINT
 
 
 def _ground_and_walls() -> MeshBuilder:

@@ -19,6 +19,7 @@ from flat_ros.data.scenes import IndoorScene, StreetScene, indoor_room, street_l
 from flat_ros.data.sensors import RGBDCamera, SpinningLidar, make_raycaster
 from flat_ros.geometry.preprocess import grid_subsample
 from flat_ros.geometry.overlap import overlap_ratio
+from flat_ros.geometry.registrability import translation_constraint
 from flat_ros.geometry.transforms import invert_transform
 
 KINDS = ("indoor", "outdoor")
@@ -28,6 +29,14 @@ OUTDOOR_VOXEL = 0.3
 OVERLAP_RADIUS_VOXELS = 2.0
 #: Fewest points a source cloud must have before it is used.
 MIN_CLOUD_POINTS = 1000
+#: What an indoor fragment needs to count as a 3DMatch-style fragment that geometry can register (see
+#: ``flat_ros.geometry.registrability``): at least this many 2.5 cm voxels (about 3 m^2 of surface) and this
+#: smallest eigenvalue of its mean normal outer product. The 9 real 3DMatch fragments of ../shared/data/real have
+#: 8 500-16 000 voxels and 0.059-0.276; without the check about half of the simulated fragments were a single wall
+#: or floor patch or a floor-and-wall crease (0.000-0.03), which no method can register.
+MIN_FRAGMENT_POINTS = 5000
+MIN_TRANSLATION_CONSTRAINT = 0.03
+FRAGMENT_NORMAL_RADIUS = 4 * INDOOR_VOXEL
 CATEGORIES = {"indoor": "indoor-sim-rgbd", "outdoor": "outdoor-sim-lidar"}
 
 
@@ -99,7 +108,8 @@ class _OverlapMeter:
 
 
 def _search_overlap(render: Callable[[float], _Candidate | None], meter: _OverlapMeter, bounds: tuple[float, float],
-                    goal: float, overlap_range: tuple[float, float], iterations: int = 7) -> _Candidate | None:
+                    goal: float, overlap_range: tuple[float, float], iterations: int = 7,
+                    usable: Callable[[_Candidate], bool] = lambda candidate: True) -> _Candidate | None:
     """Search a displacement parameter (overlap falls as it grows) for an overlap near ``goal``.
 
     Regula falsi (Illinois variant) on a shrinking bracket: the next parameter interpolates the overlaps measured at
@@ -107,7 +117,8 @@ def _search_overlap(render: Callable[[float], _Candidate | None], meter: _Overla
     always shrinks; an end that stays put twice has its overlap pulled halfway to the goal, against slow creeping.
     ``render`` returns None for an unusable viewpoint (inside furniture, too few points: treated as too little
     overlap). The first candidate within ``tolerance`` of the goal and inside the range wins; otherwise the
-    in-range candidate closest to the goal.
+    in-range candidate closest to the goal. Only candidates that ``usable`` accepts can win (it is asked only about
+    in-range ones, since it may be costly); the others still steer the search.
     """
     lo_range, hi_range = overlap_range
     tolerance = max(0.03, (hi_range - lo_range) / 10)
@@ -122,7 +133,7 @@ def _search_overlap(render: Callable[[float], _Candidate | None], meter: _Overla
         overlap = meter.estimate(candidate) if candidate is not None else 0.0
         if candidate is not None and lo_range - margin <= overlap <= hi_range + margin:
             overlap = candidate.overlap = meter.exact(candidate)
-            if lo_range <= overlap <= hi_range:
+            if lo_range <= overlap <= hi_range and usable(candidate):
                 if best is None or abs(overlap - goal) < abs(best.overlap - goal):
                     best = candidate
                 if abs(overlap - goal) <= tolerance:
@@ -182,6 +193,12 @@ class _Sweep:
                 for f in np.linspace(0.0, 1.0, frames)]
 
 
+def registrable_fragment(points: np.ndarray) -> bool:
+    """Whether an indoor fragment has the size and the surface variety of a 3DMatch fragment (constants above)."""
+    return (len(points) >= MIN_FRAGMENT_POINTS
+            and translation_constraint(points, FRAGMENT_NORMAL_RADIUS) >= MIN_TRANSLATION_CONSTRAINT)
+
+
 def _indoor_pair(seed: int, overlap_range: tuple[float, float], frames: int, max_attempts: int) -> SimPair:
     scene_rng, pose_rng, noise_rng = _streams(seed, 1, 3)
     scene = indoor_room(scene_rng)
@@ -194,7 +211,7 @@ def _indoor_pair(seed: int, overlap_range: tuple[float, float], frames: int, max
         sweep_a, sweep_b = _Sweep.random(pose_rng), _Sweep.random(pose_rng)
         source_poses = sweep_a.poses(position, yaw, frames)
         source = camera.fragment(raycaster, source_poses, noise_rng, INDOOR_VOXEL)
-        if len(source) < MIN_CLOUD_POINTS:
+        if not registrable_fragment(source):
             continue
         heading = pose_rng.uniform(0, 2 * np.pi)
         direction = np.array([np.cos(heading), np.sin(heading), 0.0])
@@ -211,7 +228,8 @@ def _indoor_pair(seed: int, overlap_range: tuple[float, float], frames: int, max
             return _Candidate(target, target, invert_transform(target_poses[0]) @ source_poses[0], s)
 
         meter = _OverlapMeter(source, radius, pose_rng)
-        best = _search_overlap(render, meter, (0.0, 1.0), goal, overlap_range)
+        best = _search_overlap(render, meter, (0.0, 1.0), goal, overlap_range,
+                               usable=lambda candidate: registrable_fragment(candidate.cloud))
         if best is not None:
             meta = {"seed": int(seed), "attempt": attempt, "goal_overlap": round(float(goal), 4),
                     "translation_m": round(float(np.linalg.norm(best.T_target_source[:3, 3])), 4),
@@ -290,7 +308,7 @@ def _default_lidar() -> SpinningLidar:
 
 def simulate_pair(kind: str, seed: int, overlap_range: tuple[float, float] = (0.1, 0.9), *,
                   separation_range_m: tuple[float, float] = (0.0, 60.0), frames: int = 5,
-                  lidar: SpinningLidar | None = None, max_attempts: int = 4) -> SimPair:
+                  lidar: SpinningLidar | None = None, max_attempts: int = 16) -> SimPair:
     """One pair of ``kind`` 'indoor' (fused RGB-D fragments) or 'outdoor' (LiDAR scans), deterministic from ``seed``.
 
     The overlap goal is drawn uniformly from ``overlap_range``; the returned pair's measured overlap (fraction of
