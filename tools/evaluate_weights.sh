@@ -4,19 +4,21 @@
 # training (training uses seeds 0..steps, validation 500 000+, checkpoint selection 600 000+), and on the real
 # pairs of ../shared/data/real of the preset's kind (skipped when ../shared is absent).
 #
-#   tools/evaluate_weights.sh indoor|outdoor [WEIGHTS] [OUT_DIR]
+#   tools/evaluate_weights.sh indoor|outdoor [WEIGHTS] [OUT_DIR] [REFINE]
 #
 # outdoor sets: "kitti" (the KITTI protocol: scans 10-15 m apart, 96 pairs, seeds 1 300 000+) and "wide"
 # (10-60 m apart, overlap 10-90 %, 24 pairs, seeds 1 200 000+, much harder than KITTI).
 # indoor sets: "match" (overlap 30-90 %, 96 pairs, seeds 1 000 000+) and "lomatch" (10-30 %, 96 pairs, seeds
 # 1 100 000+). The sets the targets are read on hold 96 pairs, so that one failure moves the recall by 1 %.
+# REFINE (none | kiss_icp | open3d, default none) is FLAT's ICP refinement (`flat-ros benchmark --refine`).
 # Writes OUT_DIR/SET.md (the summary) and OUT_DIR/SET.json (one object per pair and method); the sets are cached
 # in OUT_DIR/sets.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-preset=${1:?usage: tools/evaluate_weights.sh indoor|outdoor [WEIGHTS] [OUT_DIR]}
+preset=${1:?usage: tools/evaluate_weights.sh indoor|outdoor [WEIGHTS] [OUT_DIR] [REFINE]}
 weights=${2:-flat_ros/weights/$preset.safetensors}
 out=${3:-out/eval_$preset}
+refine=${4:-none}
 cli=.venv/bin/flat-ros
 case "$preset" in
     indoor|outdoor) ;;
@@ -62,7 +64,7 @@ else
 fi
 
 for set in "${sets[@]}"; do
-    "$cli" benchmark "$out/sets/$set" --preset "$preset" --weights "$weights" --baselines \
+    "$cli" benchmark "$out/sets/$set" --preset "$preset" --weights "$weights" --refine "$refine" --baselines \
         --out "$out/$set.json" > "$out/$set.md"
     echo "== $set ($out/$set.md)"
     grep -E '^\| (flat|fpfh_ransac|icp) \|' "$out/$set.md" | head -3

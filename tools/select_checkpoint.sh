@@ -1,22 +1,26 @@
 #!/usr/bin/env bash
 # Rank the snapshots of a training run (RUN_DIR/snapshots/step_N.safetensors, written every
-# training.snapshot_every steps) by registration recall on a 24-pair synthetic selection set whose seeds
+# training.snapshot_every steps) by registration recall on a 96-pair synthetic selection set whose seeds
 # (600 000+) are used neither by training (0..steps), validation (500 000+) nor the test sets (>= 1 000 000). The
 # run's own 8 validation pairs are too few to choose a checkpoint; this set is the choice, the test sets of
 # tools/evaluate_weights.sh are the report.
 #
-#   tools/select_checkpoint.sh indoor|outdoor RUN_DIR [MIN_STEP]
+#   tools/select_checkpoint.sh indoor|outdoor RUN_DIR [MIN_STEP] [REFINE]
 #
-# Prints one line per snapshot (step, IR, FMR, RR) and the best (ties go to the later, longer-trained one);
-# results in RUN_DIR/selection/.
+# REFINE (none | kiss_icp | open3d, default none) is FLAT's ICP refinement. Prints one line per snapshot (step,
+# IR, FMR, RR) and the best (ties go to the later, longer-trained one); results in RUN_DIR/selection96[_REFINE]/
+# (the first 24 pairs are the 24-pair set of earlier sessions, whose results are in RUN_DIR/selection/).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-preset=${1:?usage: tools/select_checkpoint.sh indoor|outdoor RUN_DIR [MIN_STEP]}
-run=${2:?usage: tools/select_checkpoint.sh indoor|outdoor RUN_DIR [MIN_STEP]}
+usage="usage: tools/select_checkpoint.sh indoor|outdoor RUN_DIR [MIN_STEP] [REFINE]"
+preset=${1:?$usage}
+run=${2:?$usage}
 min_step=${3:-0}
+refine=${4:-none}
 cli=.venv/bin/flat-ros
 [ -x "$cli" ] || { echo "run 'make setup' first (no $cli)" >&2; exit 2; }
-out=$run/selection
+out=$run/selection96
+[ "$refine" = none ] || out=${out}_$refine
 case "$preset" in
     outdoor) set_args=(--kind outdoor --min-separation 10 --max-separation 15 --overlap 0.1 0.95) ;;
     indoor) set_args=(--kind indoor --overlap 0.1 0.9) ;;
@@ -24,7 +28,7 @@ case "$preset" in
 esac
 mkdir -p "$out"
 if [ ! -f "$out/set/pairs.json" ]; then
-    "$cli" simulate "$out/set" --pairs 24 --seed 600000 "${set_args[@]}" > "$out/set.log" 2>&1 \
+    "$cli" simulate "$out/set" --pairs 96 --seed 600000 "${set_args[@]}" > "$out/set.log" 2>&1 \
         || { tail -5 "$out/set.log" >&2; exit 1; }
 fi
 
@@ -33,7 +37,7 @@ for weights in $(ls "$run"/snapshots/step_*.safetensors | sort -V); do
     step=$(basename "$weights" .safetensors); step=${step#step_}
     [ "$step" -ge "$min_step" ] || continue
     [ -f "$out/step_$step.json" ] || "$cli" benchmark "$out/set" --preset "$preset" --weights "$weights" \
-        --out "$out/step_$step.json" > "$out/step_$step.md" 2> "$out/step_$step.log"
+        --refine "$refine" --out "$out/step_$step.json" > "$out/step_$step.md" 2> "$out/step_$step.log"
     # the summary row of FLAT: | flat | pairs | IR | FMR | RR | ...
     row=$(grep -m1 -E '^\| flat \| [0-9]+ \|' "$out/step_$step.md")
     recall=$(echo "$row" | awk -F'|' '{gsub(/ /, "", $6); print $6}')
