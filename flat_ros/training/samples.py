@@ -6,6 +6,7 @@ is a pure function of the indices it is asked for.
 """
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Any, Callable
 
@@ -22,6 +23,11 @@ from flat_ros.geometry.pyramid import build_pyramid
 RawPair = dict[str, Any]
 #: Simulator streams never collide with the seeds of the synthetic test sets (>= 10^6, see BENCHMARKS.md).
 TEST_SEED_START = 1_000_000
+#: When the simulator finds no pair for a sample's seed (a room too cramped for the overlap asked for, say), the
+#: sample takes the seed this far above it, up to ``FALLBACK_TRIES`` times: far above every other seed range, so
+#: the stream stays a pure function of the index and shares no seed with validation, selection or test sets.
+FALLBACK_SEED_STRIDE = 1_000_000_000
+FALLBACK_TRIES = 3
 #: Data sources read from a directory (``data.data_dir``).
 FILE_SOURCES = ("pairs", "3dmatch", "kitti")
 
@@ -65,7 +71,17 @@ class PreparedPairs(Dataset):
 
 def _simulator(kind: str, start: int, overlap_range: tuple[float, float]) -> Callable[[int], RawPair]:
     def raw(index: int) -> RawPair:
-        pair = simulate_pair(kind, start + index, overlap_range)
+        seed = start + index
+        for attempt in range(FALLBACK_TRIES + 1):
+            try:
+                pair = simulate_pair(kind, seed, overlap_range)
+                break
+            except RuntimeError as error:
+                if attempt == FALLBACK_TRIES:
+                    raise RuntimeError(f"sample {index}: the simulator found no pair for its seed and "
+                                       f"{FALLBACK_TRIES} fallback seeds ({error})") from error
+                seed += FALLBACK_SEED_STRIDE
+                warnings.warn(f"sample {index}: {error}; using seed {seed} instead", RuntimeWarning)
         return {"source": pair.source, "target": pair.target, "T_target_source": pair.T_target_source,
                 "id": pair.id, "category": pair.category}
     return raw
