@@ -3,7 +3,8 @@
 Everything is deterministic from an integer seed. A pair's overlap is measured (``flat_ros.geometry.overlap``), not
 assumed: the second viewpoint is moved away from the first by a bisection on the displacement until the measured
 overlap lands near a target drawn uniformly from the requested range, so pairs spread over that range (including the
-3DLoMatch band, 10-30 %).
+3DLoMatch band, 10-30 %). Indoor fragments must also be registrable (:func:`registrable_fragment`): a lone wall
+patch or a floor-and-wall crease is redrawn, since no method could register it.
 """
 from __future__ import annotations
 
