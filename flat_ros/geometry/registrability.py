@@ -41,7 +41,8 @@ def translation_constraint(points: np.ndarray, normal_radius: float) -> float:
 def _surface_normals(points: np.ndarray, radius: float) -> np.ndarray:
     """Unit normals (smallest eigenvectors of the neighbourhood covariances) at a strided subset of at most
     ``_MAX_NORMALS`` points, of those with >= 3 neighbours within ``radius``; their signs are arbitrary (only
-    ``n n^T`` is used)."""
+    ``n n^T`` is used). Not open3d's ``estimate_normals``: it gives points without neighbours a default normal,
+    which would bias the mean."""
     queries = points[::-(-len(points) // _MAX_NORMALS)]
     distances, index = cKDTree(points).query(queries, k=min(_NORMAL_NEIGHBORS, len(points)),
                                              distance_upper_bound=radius)
