@@ -18,13 +18,12 @@ Run: ``.venv/bin/python benchmarks/bench_lookup.py [--entries 140007] [--slots 1
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 from typing import Callable
 
 import torch
 
 from flat_ros.model.embedding import SinusoidLookup, _InterpolatedMax
+from flat_ros.utils.timing import median_wall_ms
 
 
 def interpolated_slots(lookup: SinusoidLookup, u: torch.Tensor) -> torch.Tensor:
@@ -42,17 +41,6 @@ def interpolated_running_max(lookup: SinusoidLookup, u: torch.Tensor) -> torch.T
     """The exact interpolated running maximum (what training computes), without autograd."""
     packed, lo, step = lookup._table(u)
     return _InterpolatedMax.apply(packed, u, lo, step, lookup.table_size)
-
-
-def median_ms(function: Callable[[], object], repeats: int) -> float:
-    """Median wall time of ``function`` in milliseconds after one warm-up call."""
-    function()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
 
 
 def main() -> int:
@@ -87,10 +75,10 @@ def main() -> int:
     gradient_error = max(float((a - b).abs().max() / b.abs().max()) for a, b in zip(ours_grads, baseline_grads))
 
     with torch.no_grad():
-        inference = (median_ms(lambda: lookup.max_over(angles / 15.0), args.repeats),
-                     median_ms(lambda: interpolated_running_max(lookup, angles / 15.0), args.repeats))
-    training = (median_ms(lambda: train(lookup.max_over), args.repeats),
-                median_ms(lambda: train(lambda u: interpolated_slots(lookup, u).amax(dim=0)), args.repeats))
+        inference = (median_wall_ms(lambda: lookup.max_over(angles / 15.0), args.repeats),
+                     median_wall_ms(lambda: interpolated_running_max(lookup, angles / 15.0), args.repeats))
+    training = (median_wall_ms(lambda: train(lookup.max_over), args.repeats),
+                median_wall_ms(lambda: train(lambda u: interpolated_slots(lookup, u).amax(dim=0)), args.repeats))
 
     print(f"max over {args.slots} slots of {args.entries} entries, width 16, table 512, {args.threads} thread(s), "
           f"median of {args.repeats}")

@@ -18,9 +18,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -34,22 +33,12 @@ from flat_ros.matching.sinkhorn import log_optimal_transport
 from flat_ros.registration.lgr import local_to_global
 from flat_ros.registration.ransac import ransac_correspondences, seeded_ransac_correspondences
 from flat_ros.registration.refine import refine
+from flat_ros.utils.timing import median_wall_ms
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 #: The real indoor pair the refinement is timed on.
 REAL_PAIR = "3dm_rk_vox_6_5"
 SINKHORN_ITERATIONS = 100
-
-
-def median_ms(function: Callable[[], Any], repeats: int) -> float:
-    """Median wall time of ``repeats`` calls in milliseconds, after one warm-up call."""
-    function()
-    samples = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        samples.append(time.perf_counter() - start)
-    return float(np.median(samples)) * 1000
 
 
 def row(name: str, ours: float, base: float, base_name: str) -> None:
@@ -65,11 +54,11 @@ def bench_coarse(matcher: CoarseMatcher, generator: torch.Generator, repeats: in
     scores = (-matcher.cost(feats_p, feats_q, eigen_p, eigen_q) / matcher.temperature)[None]
     dustbin = matcher.sinkhorn.dustbin
     row(f"coarse Sinkhorn {n}x{n}, {SINKHORN_ITERATIONS} it (auto)",
-        median_ms(lambda: log_optimal_transport(scores, dustbin, SINKHORN_ITERATIONS), repeats),
-        median_ms(lambda: log_optimal_transport(scores, dustbin, SINKHORN_ITERATIONS, method="log"), repeats),
+        median_wall_ms(lambda: log_optimal_transport(scores, dustbin, SINKHORN_ITERATIONS), repeats),
+        median_wall_ms(lambda: log_optimal_transport(scores, dustbin, SINKHORN_ITERATIONS, method="log"), repeats),
         "log-domain")
     log_assignment = matcher(feats_p, feats_q, eigen_p, eigen_q)
-    print(f"coarse select (MNN, tau_c): {median_ms(lambda: matcher.select(log_assignment), repeats):.1f} ms")
+    print(f"coarse select (MNN, tau_c): {median_wall_ms(lambda: matcher.select(log_assignment), repeats):.1f} ms")
 
 
 def bench_fine(matcher: FineMatcher, generator: torch.Generator, repeats: int) -> None:
@@ -80,13 +69,13 @@ def bench_fine(matcher: FineMatcher, generator: torch.Generator, repeats: int) -
     scores = torch.einsum("bkc,blc->bkl", feats_p, feats_q) / 32 ** 0.5
     dustbin = matcher.sinkhorn.dustbin
     row(f"fine Sinkhorn {pairs}x{k}x{k}, {SINKHORN_ITERATIONS} it (auto)",
-        median_ms(lambda: log_optimal_transport(scores, dustbin, SINKHORN_ITERATIONS, mask, mask), repeats),
-        median_ms(lambda: log_optimal_transport(scores, dustbin, SINKHORN_ITERATIONS, mask, mask, method="log"),
-                  repeats), "log-domain")
+        median_wall_ms(lambda: log_optimal_transport(scores, dustbin, SINKHORN_ITERATIONS, mask, mask), repeats),
+        median_wall_ms(lambda: log_optimal_transport(scores, dustbin, SINKHORN_ITERATIONS, mask, mask,
+                                                     method="log"), repeats), "log-domain")
     log_assignment = matcher(feats_p, feats_q, mask, mask)
     points = torch.randn(pairs, k, 3, generator=generator)
     found = len(matcher.extract(log_assignment, points, points, mask, mask)[3])
-    seconds = median_ms(lambda: matcher.extract(log_assignment, points, points, mask, mask), repeats)
+    seconds = median_wall_ms(lambda: matcher.extract(log_assignment, points, points, mask, mask), repeats)
     print(f"fine extract -> {found} correspondences: {seconds:.1f} ms")
 
 
@@ -94,10 +83,10 @@ def bench_grouping(rng: np.random.Generator, repeats: int) -> None:
     """Point-to-node grouping against a dense distance matrix, then at LiDAR size."""
     fine, nodes = rng.uniform(0, 5, (8000, 3)), rng.uniform(0, 5, (400, 3))
     fine_t, nodes_t = torch.tensor(fine), torch.tensor(nodes)
-    row("group_points 8000 -> 400 (KD-tree)", median_ms(lambda: group_points(fine, nodes, 64), repeats),
-        median_ms(lambda: torch.cdist(fine_t, nodes_t).argmin(dim=1), repeats), "dense cdist+argmin only")
+    row("group_points 8000 -> 400 (KD-tree)", median_wall_ms(lambda: group_points(fine, nodes, 64), repeats),
+        median_wall_ms(lambda: torch.cdist(fine_t, nodes_t).argmin(dim=1), repeats), "dense cdist+argmin only")
     fine, nodes = rng.uniform(0, 80, (120000, 3)), rng.uniform(0, 80, (3000, 3))
-    seconds = median_ms(lambda: group_points(fine, nodes, 128), min(repeats, 3))
+    seconds = median_wall_ms(lambda: group_points(fine, nodes, 128), min(repeats, 3))
     print(f"group_points 120000 -> 3000 (LiDAR size): {seconds:.0f} ms "
           f"(a dense distance matrix would be {120000 * 3000 * 4 / 2**30:.2f} GiB)")
 
@@ -111,12 +100,12 @@ def bench_estimation(rng: np.random.Generator, repeats: int) -> None:
     target[(np.arange(count) // per_pair) % 2 == 1] = rng.uniform(-3, 3, (count // 2, 3))
     pair_index, scores = np.arange(count) // per_pair, rng.uniform(0.1, 1, count)
     row(f"LGR {count} corr, {count // per_pair} pairs, 50% out",
-        median_ms(lambda: local_to_global(source, target, scores, pair_index, 0.1, 5, 3), repeats),
-        median_ms(lambda: ransac_correspondences(source, target, 0.05, 50000, 0.999), repeats),
+        median_wall_ms(lambda: local_to_global(source, target, scores, pair_index, 0.1, 5, 3), repeats),
+        median_wall_ms(lambda: ransac_correspondences(source, target, 0.05, 50000, 0.999), repeats),
         "open3d corr. RANSAC")
     row(f"seeded RANSAC {count} corr, 50% out",
-        median_ms(lambda: seeded_ransac_correspondences(source, target, 0.05, 50000, 0.999), repeats),
-        median_ms(lambda: ransac_correspondences(source, target, 0.05, 50000, 0.999), repeats),
+        median_wall_ms(lambda: seeded_ransac_correspondences(source, target, 0.05, 50000, 0.999), repeats),
+        median_wall_ms(lambda: ransac_correspondences(source, target, 0.05, 50000, 0.999), repeats),
         "open3d corr. RANSAC")
 
 
@@ -131,8 +120,8 @@ def bench_refinement(cfg: dict[str, Any], repeats: int) -> None:
     T_gt = np.array(pair["T_target_source"])
     settings = cfg["refinement"]
     row(f"refine kiss_icp, real pair ({len(source)}/{len(target)} pts)",
-        median_ms(lambda: refine(source, target, T_gt, "kiss_icp", settings), repeats),
-        median_ms(lambda: refine(source, target, T_gt, "open3d", settings), repeats), "refine open3d p2plane")
+        median_wall_ms(lambda: refine(source, target, T_gt, "kiss_icp", settings), repeats),
+        median_wall_ms(lambda: refine(source, target, T_gt, "open3d", settings), repeats), "refine open3d p2plane")
 
 
 def main() -> None:

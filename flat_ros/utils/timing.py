@@ -1,9 +1,10 @@
 """Per-stage wall-clock timing, so every registration reports where its time went."""
 from __future__ import annotations
 
+import statistics
 import time
 from contextlib import contextmanager
-from typing import Iterator
+from typing import Callable, Iterator
 
 import torch
 
@@ -27,3 +28,14 @@ class StageTimer:
             if self.device.type == "cuda":
                 torch.cuda.synchronize(self.device)
             self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
+
+
+def median_wall_ms(function: Callable[[], object], repeats: int) -> float:
+    """Median wall time of ``repeats`` calls of ``function`` in milliseconds, after one warm-up call (benchmarks)."""
+    function()
+    samples = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        samples.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(samples)
