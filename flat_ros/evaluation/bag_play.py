@@ -56,6 +56,9 @@ NODE_OUTPUTS = {POSE: POSE_STAMPED, POSE_WITH_COVARIANCE: "geometry_msgs/msg/Pos
                 QUALITY: DIAGNOSTIC_ARRAY, ACCUMULATED_POSE: POSE_STAMPED}
 #: Outputs a result is assembled from (the verdict, the matches, the pose when accepted).
 REPLY_OUTPUTS = (QUALITY, CORRESPONDENCES, POSE)
+#: Seconds to wait for a service's answer before the request is sent again (doubling up to the maximum).
+REQUEST_RETRY_S = 2.0
+REQUEST_RETRY_MAX_S = 16.0
 #: Node parameters bag-play reads before it sends anything.
 SETTING_NAMES = ("mode", "method", "preset", "use_sim_time", "keyframe_distance", "keyframe_angle_deg",
                  "keyframe_count")
@@ -327,8 +330,31 @@ class NodeLink:
                                    f"{self.context.get_domain_id()}? (node name and namespace as given?)")
             time.sleep(0.05)
 
-    def _result_of(self, future: Any, deadline: float, alive: Callable[[], None] | None, what: str) -> Any:
-        self._wait(future.done, deadline, alive, f"no answer to {what}")
+    def _call(self, service_type: Any, service: str, request: Any, deadline: float,
+              alive: Callable[[], None] | None, what: str) -> Any:
+        """The response of ``service`` to ``request``, sent again while none comes.
+
+        A request sent just after a service appears can be lost (the server's reply writer may not have matched
+        the client's reader yet, a known DDS discovery race), so one send that is never answered would stall the
+        connection until ``deadline``; both services called here are idempotent, so resending is safe.
+        """
+        client = self.node.create_client(service_type, service)
+        try:
+            self._wait(client.service_is_ready, deadline, alive, f"the service {service} did not appear")
+            patience = REQUEST_RETRY_S
+            while True:
+                future = client.call_async(request)
+                resend_at = min(deadline, time.monotonic() + patience)
+                try:
+                    self._wait(future.done, resend_at, alive, f"no answer to {what}")
+                    break
+                except RuntimeError:
+                    if time.monotonic() > deadline:
+                        raise
+                    client.remove_pending_request(future)
+                    patience = min(2.0 * patience, REQUEST_RETRY_MAX_S)
+        finally:
+            self.node.destroy_client(client)
         if future.exception() is not None:
             raise RuntimeError(f"{what} failed: {future.exception()}")
         return future.result()
@@ -337,14 +363,9 @@ class NodeLink:
         from rcl_interfaces.srv import GetParameters
         from rclpy.parameter import parameter_value_to_python
 
-        client = self.node.create_client(GetParameters, f"{self.address.full_name}/get_parameters")
-        try:
-            self._wait(client.service_is_ready, deadline, alive,
-                       f"the parameter service of {self.address.full_name} did not appear")
-            future = client.call_async(GetParameters.Request(names=list(SETTING_NAMES)))
-            response = self._result_of(future, deadline, alive, "the parameter request")
-        finally:
-            self.node.destroy_client(client)
+        response = self._call(GetParameters, f"{self.address.full_name}/get_parameters",
+                              GetParameters.Request(names=list(SETTING_NAMES)), deadline, alive,
+                              "the parameter request")
         values = dict(zip(SETTING_NAMES, (parameter_value_to_python(v) for v in response.values)))
         unset = [name for name, value in values.items() if value is None]
         if unset:
@@ -356,12 +377,7 @@ class NodeLink:
     def _call_reset(self, deadline: float, alive: Callable[[], None] | None) -> None:
         from std_srvs.srv import Trigger
 
-        client = self.node.create_client(Trigger, self.address.topic(RESET))
-        try:
-            self._wait(client.service_is_ready, deadline, alive, "the node's ~/reset service did not appear")
-            response = self._result_of(client.call_async(Trigger.Request()), deadline, alive, "~/reset")
-        finally:
-            self.node.destroy_client(client)
+        response = self._call(Trigger, self.address.topic(RESET), Trigger.Request(), deadline, alive, "~/reset")
         if not response.success:
             raise RuntimeError(f"{self.address.full_name} refused ~/reset: {response.message}")
 
