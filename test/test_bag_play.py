@@ -254,38 +254,3 @@ def test_a_best_effort_input_is_reported(live_node, ros_context):
         settings = link.connect(10.0)
         assert settings.mode == "pair" and settings.method == "fpfh_ransac" and settings.preset == "outdoor"
         assert link.best_effort_inputs(settings.roles) == [f"{NODE_BASE}/source"]
-
-
-def test_a_service_request_that_gets_no_answer_is_sent_again(ros_context):
-    """The reset service is served only after the link's first wait ran out (a request lost in discovery looks the
-    same from the client): the link sends it again and takes the answer instead of stalling to its deadline."""
-    import time
-
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-    from std_srvs.srv import Trigger
-
-    from flat_ros.evaluation.bag_play import REQUEST_RETRY_S, NodeAddress, NodeLink
-
-    server = rclpy.create_node("late_server", namespace=NAMESPACE, context=ros_context)
-    received = []
-
-    def answer(request, response):
-        received.append(time.monotonic())
-        response.success = True
-        return response
-
-    server.create_service(Trigger, f"{NODE_BASE}/reset", answer)
-    executor = SingleThreadedExecutor(context=ros_context)
-    executor.add_node(server)
-    late_start = threading.Timer(REQUEST_RETRY_S + 1.0, lambda: threading.Thread(target=executor.spin,
-                                                                                 daemon=True).start())
-    late_start.start()
-    try:
-        with NodeLink(NodeAddress(NAMESPACE), domain_id=ros_context.get_domain_id()) as link:
-            link._call_reset(time.monotonic() + 30.0, None)
-    finally:
-        late_start.cancel()
-        executor.shutdown()
-        server.destroy_node()
-    assert len(received) >= 2          # the first request and at least one resend reached the server

@@ -1,6 +1,8 @@
 """The live node under bad inputs, bursts, parameter changes and QoS mismatches: it counts, reports and goes on."""
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
@@ -13,6 +15,7 @@ from flat_ros.io.pointcloud2 import create_cloud, create_xyz_cloud
 from flat_ros.registration.factory import build_registrar
 from flat_ros.ros.messages import matrix_from_pose, to_ns, to_time
 from flat_ros.ros.node import EventLog, RegistrationNode
+from flat_ros.ros.services import call_until_answered
 from node_harness import ROOM_POINTS, ROOM_VOXEL, NodeHarness, Room, assert_close, motion, stamp, wait_for
 
 pytestmark = pytest.mark.ros
@@ -215,8 +218,8 @@ def test_enable_and_reset_services(harness_factory, room: Room) -> None:
     assert enable.wait_for_service(timeout_sec=10.0) and reset.wait_for_service(timeout_sec=10.0)
 
     def call(client, request):
-        future = client.call_async(request)
-        assert wait_for(future.done, 10.0)
+        future = call_until_answered(client, request, time.monotonic() + 10.0)
+        assert future is not None
         return future.result()
 
     assert call(enable, SetBool.Request(data=False)).success

@@ -56,9 +56,6 @@ NODE_OUTPUTS = {POSE: POSE_STAMPED, POSE_WITH_COVARIANCE: "geometry_msgs/msg/Pos
                 QUALITY: DIAGNOSTIC_ARRAY, ACCUMULATED_POSE: POSE_STAMPED}
 #: Outputs a result is assembled from (the verdict, the matches, the pose when accepted).
 REPLY_OUTPUTS = (QUALITY, CORRESPONDENCES, POSE)
-#: Seconds to wait for a service's answer before the request is sent again (doubling up to the maximum).
-REQUEST_RETRY_S = 2.0
-REQUEST_RETRY_MAX_S = 16.0
 #: Node parameters bag-play reads before it sends anything.
 SETTING_NAMES = ("mode", "method", "preset", "use_sim_time", "keyframe_distance", "keyframe_angle_deg",
                  "keyframe_count")
@@ -326,35 +323,28 @@ class NodeLink:
             if alive is not None:
                 alive()
             if time.monotonic() > deadline:
-                raise RuntimeError(f"{what}: is {self.address.full_name} running, on ROS_DOMAIN_ID "
-                                   f"{self.context.get_domain_id()}? (node name and namespace as given?)")
+                raise self._not_answering(what)
             time.sleep(0.05)
+
+    def _not_answering(self, what: str) -> RuntimeError:
+        """The error for a node that did not do ``what`` in time, with the usual reasons."""
+        return RuntimeError(f"{what}: is {self.address.full_name} running, on ROS_DOMAIN_ID "
+                            f"{self.context.get_domain_id()}? (node name and namespace as given?)")
 
     def _call(self, service_type: Any, service: str, request: Any, deadline: float,
               alive: Callable[[], None] | None, what: str) -> Any:
-        """The response of ``service`` to ``request``, sent again while none comes.
+        """The response of ``service`` to ``request``, sent again while none comes
+        (:func:`flat_ros.ros.services.call_until_answered`: both services called here are idempotent)."""
+        from flat_ros.ros.services import call_until_answered
 
-        A request sent just after a service appears can be lost (the server's reply writer may not have matched
-        the client's reader yet, a known DDS discovery race), so one send that is never answered would stall the
-        connection until ``deadline``; both services called here are idempotent, so resending is safe.
-        """
         client = self.node.create_client(service_type, service)
         try:
             self._wait(client.service_is_ready, deadline, alive, f"the service {service} did not appear")
-            patience = REQUEST_RETRY_S
-            while True:
-                future = client.call_async(request)
-                resend_at = min(deadline, time.monotonic() + patience)
-                try:
-                    self._wait(future.done, resend_at, alive, f"no answer to {what}")
-                    break
-                except RuntimeError:
-                    if time.monotonic() > deadline:
-                        raise
-                    client.remove_pending_request(future)
-                    patience = min(2.0 * patience, REQUEST_RETRY_MAX_S)
+            future = call_until_answered(client, request, deadline, alive)
         finally:
             self.node.destroy_client(client)
+        if future is None:
+            raise self._not_answering(f"no answer to {what}")
         if future.exception() is not None:
             raise RuntimeError(f"{what} failed: {future.exception()}")
         return future.result()
