@@ -17,7 +17,7 @@ it through ``/proc/self/clear_refs``; falls back to the process peak elsewhere).
 the ratio, which both sides of the same run share, more than absolute times.
 
 Run: ``.venv/bin/python benchmarks/bench_transformer.py [--preset indoor] [--points 300 | --real] [--repeats 10]
-[--threads 2] [--angle-neighbors K]``
+[--threads 2] [--angle-neighbors K] [--gw-iterations OUTER SINKHORN]``
 """
 from __future__ import annotations
 
@@ -96,10 +96,17 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--angle-neighbors", type=int, default=None,
                         help="override cross_geometry.angle_neighbors (k_a) of the preset")
+    parser.add_argument("--gw-iterations", type=int, nargs=2, default=None, metavar=("OUTER", "SINKHORN"),
+                        help="override cross_geometry.gw_outer_iterations and gw_sinkhorn_iterations")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    overrides = {} if args.angle_neighbors is None else {"cross_geometry": {"angle_neighbors": args.angle_neighbors}}
+    geometry_overrides = {}
+    if args.angle_neighbors is not None:
+        geometry_overrides["angle_neighbors"] = args.angle_neighbors
+    if args.gw_iterations is not None:
+        geometry_overrides["gw_outer_iterations"], geometry_overrides["gw_sinkhorn_iterations"] = args.gw_iterations
+    overrides = {"cross_geometry": geometry_overrides} if geometry_overrides else {}
     cfg = load_config(args.preset, overrides)
     input_dim = int(cfg["backbone"]["coarse_dim"])
     model = FullGeometricTransformer(cfg["transformer"], cfg["cross_geometry"], input_dim).eval()
@@ -144,8 +151,8 @@ def main() -> int:
     k, hidden = int(cfg["cross_geometry"]["angle_neighbors"]), int(cfg["transformer"]["hidden_dim"])
     source = "real indoor pair" if args.real else "synthetic room"
     print(f"preset {args.preset}, {source}: N = {n}, M = {m} superpoints, hidden {hidden}, embedding "
-          f"{cfg['transformer']['embedding_dim']}, cross-angle neighbours k_a = {k}, "
-          f"blocks {cfg['transformer']['blocks']}, {args.threads} threads, "
+          f"{cfg['transformer']['embedding_dim']}, cross-angle neighbours k_a = {k}, GW "
+          f"{cfg['cross_geometry']['gw_outer_iterations']} x {cfg['cross_geometry']['gw_sinkhorn_iterations']}, blocks {cfg['transformer']['blocks']}, {args.threads} threads, "
           f"{args.repeats} repeats")
     print(f"{'stage':32s} {'wall ms':>9s} {'cpu ms':>9s}")
     for name in cases:
