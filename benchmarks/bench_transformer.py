@@ -148,12 +148,12 @@ def main() -> int:
         peak_full = added_peak_mb(full)
         peak_vanilla = added_peak_mb(vanilla)
 
-    k, hidden = int(cfg["cross_geometry"]["angle_neighbors"]), int(cfg["transformer"]["hidden_dim"])
+    geo, hidden = cfg["cross_geometry"], int(cfg["transformer"]["hidden_dim"])
     source = "real indoor pair" if args.real else "synthetic room"
     print(f"preset {args.preset}, {source}: N = {n}, M = {m} superpoints, hidden {hidden}, embedding "
-          f"{cfg['transformer']['embedding_dim']}, cross-angle neighbours k_a = {k}, GW "
-          f"{cfg['cross_geometry']['gw_outer_iterations']} x {cfg['cross_geometry']['gw_sinkhorn_iterations']}, blocks {cfg['transformer']['blocks']}, {args.threads} threads, "
-          f"{args.repeats} repeats")
+          f"{cfg['transformer']['embedding_dim']}, cross-angle neighbours k_a = {geo['angle_neighbors']}, GW "
+          f"{geo['gw_outer_iterations']} x {geo['gw_sinkhorn_iterations']}, blocks {cfg['transformer']['blocks']}, "
+          f"{args.threads} threads, {args.repeats} repeats")
     print(f"{'stage':32s} {'wall ms':>9s} {'cpu ms':>9s}")
     for name in cases:
         print(f"{name:32s} {1e3 * statistics.median(walls[name]):9.1f} {1e3 * statistics.median(cpus[name]):9.1f}")
@@ -162,8 +162,9 @@ def main() -> int:
     print(f"ratio full / vanilla: wall {wall_ratio:.2f}, cpu {cpu_ratio:.2f} "
           f"(cross-geometric overhead {100 * (wall_ratio - 1):.0f} % wall, {100 * (cpu_ratio - 1):.0f} % cpu; "
           f"target <= 30 %)")
+    literal_mb = n * m * int(geo["angle_neighbors"]) * hidden * 4 / 2**20
     print(f"peak memory added by one forward: full {peak_full:.0f} MB, vanilla {peak_vanilla:.0f} MB "
-          f"(a literal N x M x k x hidden float32 angle tensor alone would be {n * m * k * hidden * 4 / 2**20:.0f} MB)")
+          f"(a literal N x M x k x hidden float32 angle tensor alone would be {literal_mb:.0f} MB)")
     return 0
 
 
