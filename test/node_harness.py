@@ -198,7 +198,7 @@ class NodeHarness:
     def close(self) -> None:
         """Stop spinning and destroy both nodes."""
         self.executor.shutdown(timeout_sec=5.0)
-        self._thread.join(timeout=5.0)
+        self._thread.join(timeout=30.0)
         self.probe.destroy_node()
         self.node.destroy_node()
 

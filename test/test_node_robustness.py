@@ -75,6 +75,8 @@ def test_burst_larger_than_queue_keeps_the_newest(harness_factory, room: Room) -
     dropped = int(values.get("source_dropped_queue_full", 0))
     assert dropped >= 1 and registered + dropped == 8
     assert values["balanced"] == "True"
+    # Diagnostics and poses travel on different topics, so the last pose may arrive after the counts that report it.
+    assert wait_for(lambda: len(harness.messages("pose")) >= registered, 20.0), harness.messages("pose")
     stamps = sorted(to_ns(p.header.stamp) for p in harness.messages("pose"))
     assert len(stamps) == registered
     # The queue kept the newest: the last two of the burst were processed, and everything dropped was older.
