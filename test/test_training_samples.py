@@ -13,7 +13,7 @@ def test_a_seed_without_a_pair_falls_back_to_a_distant_fixed_seed(monkeypatch):
     real = samples.simulate_pair
     asked = []
 
-    def no_pair_below_the_stride(kind, seed, overlap_range):
+    def no_pair_below_the_stride(kind, seed, overlap_range, **options):
         asked.append(seed)
         if seed < samples.FALLBACK_SEED_STRIDE:
             raise RuntimeError("no pair with overlap in range")
@@ -32,7 +32,7 @@ def test_a_seed_without_a_pair_falls_back_to_a_distant_fixed_seed(monkeypatch):
 def test_the_stream_gives_up_with_a_clear_error_after_the_fallbacks(monkeypatch):
     asked = []
 
-    def never(kind, seed, overlap_range):
+    def never(kind, seed, overlap_range, **options):
         asked.append(seed)
         raise RuntimeError("no pair with overlap in range")
 
@@ -40,3 +40,37 @@ def test_the_stream_gives_up_with_a_clear_error_after_the_fallbacks(monkeypatch)
     with pytest.raises(RuntimeError, match="sample 0: .* and 3 fallback seeds"), pytest.warns(RuntimeWarning):
         samples._simulator("indoor", 5, RANGE)(0)
     assert asked == [5 + k * samples.FALLBACK_SEED_STRIDE for k in range(samples.FALLBACK_TRIES + 1)]
+
+
+def _outdoor_cfg(**data):
+    return {"seed": 0, "optim": {"epochs": 1, "steps_per_epoch": 2},
+            "data": {"source": "simulator", "kind": "outdoor", "train_seed_start": 0, "val_seed_start": 500000,
+                     "val_pairs": 2, "overlap_range": [0.1, 0.95], "augment": False, **data}}
+
+
+def test_the_configured_scan_separation_reaches_the_simulator(monkeypatch):
+    seen = []
+
+    def recording(kind, seed, overlap_range, **options):
+        seen.append(options)
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(samples, "simulate_pair", recording)
+    stream = samples.build_pair_dataset({}, _outdoor_cfg(separation_range_m=[10, 20]), "train")
+    with pytest.raises(RuntimeError), pytest.warns(RuntimeWarning):
+        stream.raw(0)
+    assert seen[0] == {"separation_range_m": (10.0, 20.0)}
+
+
+def test_a_simulated_training_pair_is_as_far_apart_as_configured():
+    raw = samples._simulator("outdoor", 0, (0.1, 0.95), **samples._simulator_options(
+        {"kind": "outdoor", "separation_range_m": [10, 15]}))
+    distance = np.linalg.norm(np.asarray(raw(0)["T_target_source"])[:3, 3])
+    assert 10.0 <= distance <= 15.0
+
+
+def test_a_scan_separation_for_indoor_pairs_is_refused():
+    cfg = _outdoor_cfg(separation_range_m=[10, 20])
+    cfg["data"]["kind"] = "indoor"
+    with pytest.raises(ValueError, match="outdoor simulator pairs only"):
+        samples.build_pair_dataset({}, cfg, "train")

@@ -69,12 +69,13 @@ class PreparedPairs(Dataset):
                 "id": str(pair.get("id", index)), "category": str(pair["category"])}
 
 
-def _simulator(kind: str, start: int, overlap_range: tuple[float, float]) -> Callable[[int], RawPair]:
+def _simulator(kind: str, start: int, overlap_range: tuple[float, float],
+               **simulator_options: Any) -> Callable[[int], RawPair]:
     def raw(index: int) -> RawPair:
         seed = start + index
         for attempt in range(FALLBACK_TRIES + 1):
             try:
-                pair = simulate_pair(kind, seed, overlap_range)
+                pair = simulate_pair(kind, seed, overlap_range, **simulator_options)
                 break
             except RuntimeError as error:
                 if attempt == FALLBACK_TRIES:
@@ -85,6 +86,20 @@ def _simulator(kind: str, start: int, overlap_range: tuple[float, float]) -> Cal
         return {"source": pair.source, "target": pair.target, "T_target_source": pair.T_target_source,
                 "id": pair.id, "category": pair.category}
     return raw
+
+
+def _simulator_options(data: dict[str, Any]) -> dict[str, Any]:
+    """Keyword options of :func:`simulate_pair` set by the ``data`` section: ``separation_range_m`` [lo, hi], how
+    far apart the two outdoor scans are (the KITTI protocol pairs scans at least 10 m apart)."""
+    separation = data.get("separation_range_m")
+    if separation is None:
+        return {}
+    if data["kind"] != "outdoor":
+        raise ValueError("data.separation_range_m applies to outdoor simulator pairs only; remove it for "
+                         f"kind '{data['kind']}'")
+    if len(separation) != 2:
+        raise ValueError(f"data.separation_range_m must be [lo, hi] in metres, got {separation!r}")
+    return {"separation_range_m": (float(separation[0]), float(separation[1]))}
 
 
 def _from_dataset(dataset: Dataset) -> Callable[[int], RawPair]:
@@ -102,7 +117,7 @@ def build_pair_dataset(cfg: dict[str, Any], train_cfg: dict[str, Any], split: st
         start = int(data["train_seed_start"] if train else data["val_seed_start"])
         if start + steps * 8 >= TEST_SEED_START and train:
             raise ValueError("training seeds would reach the synthetic test seeds (>= 1e6)")
-        raw = _simulator(kind, start, tuple(data["overlap_range"]))
+        raw = _simulator(kind, start, tuple(data["overlap_range"]), **_simulator_options(data))
         length = steps * 64 if train else int(data["val_pairs"])
     else:
         if source not in FILE_SOURCES:
