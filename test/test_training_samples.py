@@ -29,17 +29,21 @@ def test_a_seed_without_a_pair_falls_back_to_a_distant_fixed_seed(monkeypatch):
     np.testing.assert_array_equal(pair["T_target_source"], expected.T_target_source)
 
 
+def never_a_pair(asked: list):
+    """A simulator that finds no pair for any seed; it appends (seed, options) of each call to ``asked``."""
+    def simulate(kind, seed, overlap_range, **options):
+        asked.append((seed, options))
+        raise RuntimeError("no pair with overlap in range")
+    return simulate
+
+
 def test_the_stream_gives_up_with_a_clear_error_after_the_fallbacks(monkeypatch):
     asked = []
-
-    def never(kind, seed, overlap_range, **options):
-        asked.append(seed)
-        raise RuntimeError("no pair with overlap in range")
-
-    monkeypatch.setattr(samples, "simulate_pair", never)
+    monkeypatch.setattr(samples, "simulate_pair", never_a_pair(asked))
     with pytest.raises(RuntimeError, match="sample 0: .* and 3 fallback seeds"), pytest.warns(RuntimeWarning):
         samples._simulator("indoor", 5, RANGE)(0)
-    assert asked == [5 + k * samples.FALLBACK_SEED_STRIDE for k in range(samples.FALLBACK_TRIES + 1)]
+    assert [seed for seed, _ in asked] == [5 + k * samples.FALLBACK_SEED_STRIDE
+                                           for k in range(samples.FALLBACK_TRIES + 1)]
 
 
 def _outdoor_cfg(**data):
@@ -49,17 +53,12 @@ def _outdoor_cfg(**data):
 
 
 def test_the_configured_scan_separation_reaches_the_simulator(monkeypatch):
-    seen = []
-
-    def recording(kind, seed, overlap_range, **options):
-        seen.append(options)
-        raise RuntimeError("stop here")
-
-    monkeypatch.setattr(samples, "simulate_pair", recording)
+    asked = []
+    monkeypatch.setattr(samples, "simulate_pair", never_a_pair(asked))
     stream = samples.build_pair_dataset({}, _outdoor_cfg(separation_range_m=[10, 20]), "train")
     with pytest.raises(RuntimeError), pytest.warns(RuntimeWarning):
         stream.raw(0)
-    assert seen[0] == {"separation_range_m": (10.0, 20.0)}
+    assert asked[0][1] == {"separation_range_m": (10.0, 20.0)}
 
 
 def test_a_simulated_training_pair_is_as_far_apart_as_configured():
