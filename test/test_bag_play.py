@@ -23,9 +23,11 @@ NODE_BASE = f"{NAMESPACE}/flat_registration_node"
 EPOCH_S = 1_700_000_000
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 #: How far two runs of FPFH + RANSAC on the same pair may land apart: open3d's parallel RANSAC draws its hypotheses
-#: in an order that depends on thread scheduling, so estimates agree to about its accuracy, not to the last bit.
-SAME_ROTATION_DEG = 1.0
-SAME_TRANSLATION_M = 0.5
+#: in an order that depends on thread scheduling, so estimates agree to about its accuracy, not to the last bit
+#: (a clean-clone CI run saw 2.6 degrees between two estimates of one pair). The bound is the KITTI criterion the
+#: verdicts use; which pairs were registered is checked exactly, by their indices and verdicts.
+SAME_ROTATION_DEG = 5.0
+SAME_TRANSLATION_M = 2.0
 
 
 def assert_same_estimate(T_a, T_b) -> None:
