@@ -235,6 +235,11 @@ def test_train_command_reports_a_corrupt_state(tiny_run: Run, tmp_path: Path,
     assert "flat-ros train: error: cannot resume" in capsys.readouterr().err
 
 
+def _recipe(name: str) -> dict[str, Any]:
+    with open(REPO / "config" / name, "r", encoding="utf-8") as handle:
+        return yaml.safe_load(handle)
+
+
 def _keys(tree: Any, prefix: str = "") -> set[str]:
     if not isinstance(tree, dict):
         return {prefix}
@@ -246,13 +251,24 @@ def _keys(tree: Any, prefix: str = "") -> set[str]:
 def test_paper_recipes_build_a_trainer(recipe: str, preset: str, tmp_path: Path) -> None:
     """The paper-sized GPU recipes have every key of the shipped recipes and build their trainer (preset found,
     training seeds clear of the validation and test seeds); training itself needs a GPU."""
-    with open(REPO / "config" / recipe, "r", encoding="utf-8") as handle:
-        cfg = yaml.safe_load(handle)
-    with open(REPO / "config" / "train_indoor.yaml", "r", encoding="utf-8") as handle:
-        assert _keys(cfg) == _keys(yaml.safe_load(handle))
+    cfg = _recipe(recipe)
+    assert _keys(cfg) == _keys(_recipe("train_indoor.yaml"))
     trainer = Trainer(cfg, device="cpu", output_dir=str(tmp_path), quiet=True)
     assert trainer.cfg["preset"] == preset
     assert trainer.total_steps == cfg["optim"]["epochs"] * cfg["optim"]["steps_per_epoch"]
+    assert cfg["data"]["train_seed_start"] + 8 * trainer.total_steps <= cfg["data"]["val_seed_start"]
+
+
+@pytest.mark.parametrize("recipe, first_run", [("train_indoor_finetune.yaml", "train_indoor.yaml"),
+                                               ("train_outdoor_kitti.yaml", "train_outdoor.yaml")])
+def test_fine_tuning_recipes_draw_pairs_the_first_run_never_saw(recipe: str, first_run: str, tmp_path: Path) -> None:
+    """A fine-tuning recipe builds its trainer for the same preset, and its training seeds lie clear of those of the
+    run whose weights it starts from and of the validation seeds: it must see new pairs, not replay old ones."""
+    cfg, base = _recipe(recipe), _recipe(first_run)
+    trainer = Trainer(cfg, device="cpu", output_dir=str(tmp_path), quiet=True)
+    assert trainer.cfg["preset"] == base["preset"]
+    base_steps = base["optim"]["epochs"] * base["optim"]["steps_per_epoch"]
+    assert cfg["data"]["train_seed_start"] >= base["data"]["train_seed_start"] + 8 * base_steps
     assert cfg["data"]["train_seed_start"] + 8 * trainer.total_steps <= cfg["data"]["val_seed_start"]
 
 
