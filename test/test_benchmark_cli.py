@@ -11,10 +11,12 @@ import pytest
 from flat_ros.cli import main
 from flat_ros.evaluation.benchmark import PairSpec, RansacSettings, load_pairs, score_result, summary_markdown
 from flat_ros.evaluation.metrics import registration_rmse, rre_deg, rte
+from flat_ros.geometry.overlap import overlap_ratio, overlap_ratios
 from flat_ros.geometry.transforms import apply_transform, axis_angle_to_matrix, invert_transform, make_transform
 from flat_ros.registration.result import Correspondences, RegistrationResult
 
-KEYS = {"id", "method", "T_target_source", "seconds", "rre", "rte", "rmse", "success", "inlier_ratio"}
+KEYS = {"id", "method", "T_target_source", "seconds", "rre", "rte", "rmse", "success", "inlier_ratio", "fitness",
+        "fitness_gt", "ambiguous"}
 
 
 def _terrain_mesh(rng: np.random.Generator, size: float = 3.0, cells: int = 60) -> o3d.geometry.TriangleMesh:
@@ -76,6 +78,7 @@ def test_benchmark_fpfh_with_baselines_writes_records(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert code == 0
     assert "| fpfh_ransac | 2 |" in printed and "| icp | 2 |" in printed and "### Per category" in printed
+    assert "### Misses" in printed
     records = json.loads(out.read_text())
     expected = [("large", "fpfh_ransac"), ("large", "icp"), ("small", "fpfh_ransac"), ("small", "icp")]
     assert sorted((r["id"], r["method"]) for r in records) == expected
@@ -110,14 +113,14 @@ def test_sampled_scores_of_putative_correspondences():
                                 inlier_mask=~outliers, inlier_rmse=0.01, timings={"all": 1.0}, device="cpu",
                                 method="flat")
     pair = PairSpec("synthetic", "indoor-synthetic", Path("s.npy"), Path("t.npy"), T_gt)
-    record = score_result(pair, source, result, 1.0, samples=(2500, 250),
+    record = score_result(pair, source, target, result, 1.0, samples=(2500, 250),
                           ransac=RansacSettings(0.05, 5000, 0.999))
     assert record.inlier_ratio == pytest.approx(np.mean(~outliers), abs=0.01)
     ir_many, ok_many = record.sampled[2500]
     ir_few, ok_few = record.sampled[250]
     assert ir_few > 0.9 > ir_many > record.inlier_ratio
     assert ok_few and ok_many and record.success
-    failed = score_result(pair, source, RegistrationResult.failed("no matches", "flat"), 0.5,
+    failed = score_result(pair, source, target, RegistrationResult.failed("no matches", "flat"), 0.5,
                           samples=(2500, 250), ransac=RansacSettings(0.05, 5000, 0.999))
     assert failed.inlier_ratio == 0.0 and failed.sampled == {2500: (0.0, False), 250: (0.0, False)}
     assert not failed.success and failed.status == "failed"
@@ -155,3 +158,52 @@ def test_benchmark_on_real_pairs_with_fpfh(real_pairs_dir, tmp_path, capsys):
         assert record["rre"] == pytest.approx(rre_deg(T, pairs[record["id"]].T_target_source), abs=1e-6)
         assert record["success"] == (record["rmse"] < 0.2)
         assert 0.0 <= record["inlier_ratio"] <= 1.0
+
+
+def _two_walls(rng: np.random.Generator, with_cabinet: bool) -> np.ndarray:
+    """Points on two parallel walls 4 m apart (symmetric under a half turn about the vertical axis through the
+    middle), optionally with a cabinet against one of them that breaks the symmetry."""
+    wall = np.stack([rng.uniform(-3, 3, 4000), np.full(4000, 2.0), rng.uniform(0, 2.5, 4000)], axis=1)
+    points = [wall, wall * [1, -1, 1]]
+    if with_cabinet:
+        points.append(np.stack([rng.uniform(0, 1, 1500), rng.uniform(1.5, 2.0, 1500), rng.uniform(0, 1, 1500)], 1))
+    return np.concatenate(points)
+
+
+@pytest.mark.parametrize("with_cabinet, ambiguous", [(False, True), (True, False)])
+def test_a_miss_is_ambiguous_only_when_the_wrong_pose_fits_as_well(with_cabinet: bool, ambiguous: bool) -> None:
+    """The half turn of a symmetric pair of walls maps the source onto the target as well as the truth does: that
+    miss is counted ambiguous; with a cabinet on one wall the turned estimate leaves it hanging in free space (its
+    fitness drops below the truth's) and the same miss is the method's own. Fitness is scored at the protocol's
+    inlier threshold, so the truth of a noise-free pair fits every point."""
+    cloud = _two_walls(np.random.default_rng(3), with_cabinet)
+    T_gt = make_transform(axis_angle_to_matrix(np.array([0.0, 0.0, 0.3])), np.array([0.4, -0.2, 0.0]))
+    source, target = cloud, apply_transform(T_gt, cloud)
+    half_turn = make_transform(axis_angle_to_matrix(np.array([0.0, 0.0, np.pi])), np.zeros(3))
+    empty = Correspondences(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
+    wrong = RegistrationResult(T_target_source=T_gt @ half_turn, correspondences=empty, inlier_mask=np.zeros(0, bool),
+                               inlier_rmse=0.0, timings={}, device="cpu", method="fpfh_ransac")
+    pair = PairSpec("walls", "indoor-synthetic", Path("s.npy"), Path("t.npy"), T_gt)
+    record = score_result(pair, source, target, wrong, 1.0)
+    assert not record.success and record.fitness_gt == 1.0
+    assert record.ambiguous is ambiguous
+    assert (record.fitness == 1.0) if ambiguous else (record.fitness < 0.9)
+    failed = score_result(pair, source, target, RegistrationResult.failed("no matches", "fpfh_ransac"), 0.5)
+    assert not failed.ambiguous  # no estimate: nothing to call ambiguous
+    table = summary_markdown([record, failed], "walls")
+    assert f"| fpfh_ransac | 2 | {int(ambiguous)} |" in table
+    assert record.to_json()["ambiguous"] is ambiguous
+
+
+def test_overlap_under_several_transforms_measures_one_subset() -> None:
+    """overlap_ratios scores every transform on the same source points; a bounded subset estimates the full ratio
+    and a bound below one point is refused."""
+    rng = np.random.default_rng(5)
+    source = rng.uniform(-1, 1, size=(20000, 3))
+    target = source[source[:, 0] > 0]  # the target sees half of the source
+    shift = make_transform(np.eye(3), np.array([5.0, 0.0, 0.0]))
+    full, gone = overlap_ratios(source, target, [np.eye(4), shift], 1e-6)
+    assert full == pytest.approx(np.mean(source[:, 0] > 0)) and gone == 0.0
+    assert overlap_ratio(source, target, np.eye(4), 1e-6, max_points=2000) == pytest.approx(full, abs=0.04)
+    with pytest.raises(ValueError, match="max_points"):
+        overlap_ratio(source, target, np.eye(4), 0.1, max_points=0)

@@ -15,8 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from flat_ros.bags.reader import BagReader, SkippedMessage, stamp_to_ns
-from flat_ros.evaluation.metrics import GT_RIGIDITY_TOLERANCE
-from flat_ros.geometry.transforms import invert_transform, is_rigid
+from flat_ros.geometry.transforms import GT_RIGIDITY_TOLERANCE, invert_transform, is_rigid
 
 #: How far from orthonormal a pose's rotation may be: published ground truth is often orthonormal to only ~1e-3
 #: (3DMatch's gt.log); such rotations are accepted and re-orthonormalised where quaternions are formed.

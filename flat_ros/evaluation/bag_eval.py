@@ -19,7 +19,6 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 from matplotlib.figure import Figure
-from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from flat_ros.bags.ground_truth import GroundTruthSpec, Trajectory, load_ground_truth, relative_transform
@@ -28,7 +27,7 @@ from flat_ros.bags.reader import BagReader, CloudSequence
 from flat_ros.bags.writer import BagWriter
 from flat_ros.evaluation.metrics import (BenchmarkProtocol, inlier_ratio, protocol_for_category,
                                          registration_rmse, rre_deg, rte)
-from flat_ros.geometry.transforms import apply_transform
+from flat_ros.geometry.overlap import overlap_ratio
 from flat_ros.registration.result import Registrar, RegistrationResult
 
 DISTANCE_EDGES = (0.0, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, math.inf)
@@ -170,18 +169,6 @@ class PairRecord:
         return out
 
 
-def overlap_ratio(source: np.ndarray, target: np.ndarray, T_target_source: np.ndarray, radius: float) -> float:
-    """Fraction of source points with a target point within ``radius`` once moved by the true transform.
-
-    Computed on at most ``OVERLAP_SAMPLE`` source points (a fixed-seed subset) to stay cheap on long bags.
-    """
-    if len(source) > OVERLAP_SAMPLE:
-        source = source[np.random.default_rng(0).choice(len(source), OVERLAP_SAMPLE, replace=False)]
-    distances, _ = cKDTree(target).query(apply_transform(T_target_source, source), k=1,
-                                         distance_upper_bound=radius)
-    return float(np.mean(np.isfinite(distances)))
-
-
 def run_pairs(inputs: EvalInputs, pairs: Sequence[Pair], registrar: Registrar, protocol: BenchmarkProtocol,
               overlap_radius: float) -> Iterator[tuple[PairRecord, RegistrationResult]]:
     """Register every pair; measure errors (RRE, RTE, RMSE), the correspondences' true inlier ratio, distance and
@@ -204,7 +191,7 @@ def run_pairs(inputs: EvalInputs, pairs: Sequence[Pair], registrar: Registrar, p
             T_gt = relative_transform(inputs.target_poses[pair.target], inputs.source_poses[pair.source])
             record.T_gt = T_gt.tolist()
             record.distance_m = float(np.linalg.norm(T_gt[:3, 3]))
-            record.overlap = overlap_ratio(source.points, target.points, T_gt, overlap_radius)
+            record.overlap = overlap_ratio(source.points, target.points, T_gt, overlap_radius, OVERLAP_SAMPLE)
             record.rre_deg, record.rte_m = rre_deg(T_est, T_gt), rte(T_est, T_gt)
             record.rmse_m = registration_rmse(T_est, T_gt, source.points)
             matches = result.correspondences

@@ -3,7 +3,11 @@ markdown summary with the paper's metrics.
 
 For each pair and method the record holds the estimate, the wall-clock seconds of ``register`` (file reading
 excluded), RRE, RTE, RMSE, success under the pair's protocol (``metrics.protocol_for_category``) and the inlier
-ratio of the method's correspondences under the ground truth. Methods that output putative, scored
+ratio of the method's correspondences under the ground truth, and the fitness of the estimate and of the ground
+truth (the fraction of source points that land within the inlier threshold of a target point). A miss whose
+estimate fits at least as well as the ground truth is *ambiguous*: the clouds alone prefer the wrong pose (a
+symmetric room, a featureless corridor), so no geometric method can be expected to find the truth; the summary
+counts such misses, which tells a method's errors from a data set's. Methods that output putative, scored
 correspondences (FLAT) are also scored like the paper's Table 1: their top-k correspondences for each budget k
 (5000 ... 250) give an inlier ratio, and correspondence RANSAC (the preset's ``estimation.ransac_*`` settings)
 on those k alone gives a registration whose success counts towards RR at k.
@@ -21,10 +25,11 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from flat_ros.evaluation.metrics import (FMR_THRESHOLD, GT_RIGIDITY_TOLERANCE, PROTOCOLS, BenchmarkProtocol,
+from flat_ros.evaluation.metrics import (FMR_THRESHOLD, PROTOCOLS, BenchmarkProtocol,
                                          feature_matching_recall, inlier_ratio, protocol_for_category,
                                          registration_rmse, rre_deg, rte, top_k_correspondences)
-from flat_ros.geometry.transforms import is_rigid
+from flat_ros.geometry.overlap import overlap_ratios
+from flat_ros.geometry.transforms import GT_RIGIDITY_TOLERANCE, is_rigid
 from flat_ros.io.files import load_cloud
 from flat_ros.registration.ransac import ransac_correspondences
 from flat_ros.registration.result import Registrar, RegistrationResult
@@ -34,6 +39,8 @@ PUTATIVE_METHODS = ("flat",)
 #: Methods that never output correspondences: their inlier ratio is n/a rather than 0.
 CORRESPONDENCE_FREE_METHODS = ("icp",)
 _REQUIRED_KEYS = ("id", "category", "source", "target", "T_target_source")
+#: Source points (a fixed-seed subset) on which fitness is measured: enough for a ratio to 1 %, cheap on big clouds.
+FITNESS_POINTS = 5000
 
 
 @dataclass(frozen=True)
@@ -80,8 +87,15 @@ class PairRecord:
     status: str
     reason: str
     protocol: str
+    fitness: float
+    fitness_gt: float
     sampled: dict[int, tuple[float, bool]] = field(default_factory=dict)   # k -> (inlier ratio, success)
     warnings: list[str] = field(default_factory=list)
+
+    @property
+    def ambiguous(self) -> bool:
+        """A miss whose estimate fits the target at least as well as the ground truth (see the module notes)."""
+        return self.status != "failed" and not self.success and self.fitness >= self.fitness_gt
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-serialisable dict (the sampled scores keyed by the budget as a string)."""
@@ -90,7 +104,8 @@ class PairRecord:
                 "seconds": self.seconds, "rre": self.rre, "rte": self.rte, "rmse": self.rmse,
                 "success": self.success, "inlier_ratio": self.inlier_ratio,
                 "num_correspondences": self.num_correspondences, "status": self.status, "reason": self.reason,
-                "protocol": self.protocol,
+                "protocol": self.protocol, "fitness": self.fitness, "fitness_gt": self.fitness_gt,
+                "ambiguous": self.ambiguous,
                 "sampled": {str(k): {"inlier_ratio": ir, "success": ok} for k, (ir, ok) in self.sampled.items()}}
 
 
@@ -147,7 +162,7 @@ def _sampled_scores(result: RegistrationResult, pair: PairSpec, source: np.ndarr
     return scores
 
 
-def score_result(pair: PairSpec, source: np.ndarray, result: RegistrationResult, seconds: float,
+def score_result(pair: PairSpec, source: np.ndarray, target: np.ndarray, result: RegistrationResult, seconds: float,
                  inlier_threshold: float | None = None, samples: Sequence[int] = (),
                  ransac: RansacSettings | None = None) -> PairRecord:
     """Score one registration result against the pair's ground truth.
@@ -160,6 +175,7 @@ def score_result(pair: PairSpec, source: np.ndarray, result: RegistrationResult,
     threshold = protocol.inlier_threshold if inlier_threshold is None else inlier_threshold
     T, T_gt = np.asarray(result.T_target_source, dtype=np.float64), pair.T_target_source
     errors = rre_deg(T, T_gt), rte(T, T_gt), registration_rmse(T, T_gt, source)
+    fitness, fitness_gt = overlap_ratios(source, target, [T, T_gt], threshold, FITNESS_POINTS)
     corr = result.correspondences
     free = result.method in CORRESPONDENCE_FREE_METHODS
     ratio = None if free else inlier_ratio(corr.source, corr.target, T_gt, threshold)
@@ -172,7 +188,8 @@ def score_result(pair: PairSpec, source: np.ndarray, result: RegistrationResult,
                       seconds=seconds, rre=errors[0], rte=errors[1], rmse=errors[2],
                       success=bool(result.success and protocol.success(*errors)), inlier_ratio=ratio,
                       num_correspondences=len(corr), status=result.status, reason=result.reason,
-                      protocol=protocol.name, sampled=sampled, warnings=list(result.warnings))
+                      protocol=protocol.name, fitness=fitness, fitness_gt=fitness_gt, sampled=sampled,
+                      warnings=list(result.warnings))
 
 
 def run_benchmark(pairs: Sequence[PairSpec], registrars: Sequence[Registrar], inlier_threshold: float | None = None,
@@ -187,7 +204,7 @@ def run_benchmark(pairs: Sequence[PairSpec], registrars: Sequence[Registrar], in
             start = time.perf_counter()
             result = registrar.register(source, target)
             seconds = time.perf_counter() - start
-            record = score_result(pair, source, result, seconds, inlier_threshold, samples, ransac)
+            record = score_result(pair, source, target, result, seconds, inlier_threshold, samples, ransac)
             records.append(record)
             if progress is not None:
                 progress(record)
@@ -259,12 +276,18 @@ def summary_markdown(records: Sequence[PairRecord], title: str, samples: Sequenc
             rows.append([method, "RR (%)", *[_percent(float(np.mean(successes[k]))) for k in samples]])
         lines += ["", "### Sampled correspondences (paper Table 1; RR by correspondence RANSAC on the top k)", ""]
         lines += _table(["method", "metric", *[str(k) for k in samples]], rows)
+    lines += ["", "### Misses", ""] + _table(
+        ["method", "misses", "ambiguous"],
+        [[m, str(sum(not r.success for r in records if r.method == m)),
+          str(sum(r.ambiguous for r in records if r.method == m))] for m in methods])
     per_protocol = ", ".join(f"{p.name} {p.inlier_threshold} m" for p in PROTOCOLS.values())
     thresholds = f"{inlier_threshold} m" if inlier_threshold is not None else f"per protocol: {per_protocol}"
     lines += ["", f"IR: inlier ratio of the method's correspondences under the ground truth ({thresholds}); FMR: "
                   f"pairs with IR > {100 * FMR_THRESHOLD:.0f}%; RR: success under the pair's protocol; RRE/RTE: "
                   f"means over successful pairs; time: mean wall-clock seconds of register(). fpfh_ransac's "
-                  f"correspondences are its RANSAC consensus set; icp has none (n/a)."]
+                  f"correspondences are its RANSAC consensus set; icp has none (n/a). Ambiguous: misses whose estimate "
+                  f"fits the target (source points within the inlier threshold of a target point) at least as well "
+                  f"as the ground truth."]
     warnings = sorted({f"{r.method}: {w}" for r in records for w in r.warnings})
     lines += [f"- warning: {w}" for w in warnings]
     return "\n".join(lines) + "\n"

@@ -34,9 +34,6 @@ from flat_ros.geometry.transforms import apply_transform, invert_transform, rota
 FMR_THRESHOLD = 0.05
 #: The paper's Table 1 correspondence budgets.
 SAMPLE_COUNTS = (5000, 2500, 1000, 500, 250)
-#: Ground truth composed from float poses is only nearly orthonormal (3DMatch's gt.log: errors up to ~6e-4), so
-#: checks of a ground-truth transform allow this much deviation from a rotation.
-GT_RIGIDITY_TOLERANCE = 1e-2
 #: Official 3DMatch threshold on the information-weighted error (metres, squared in the test).
 OFFICIAL_ERROR_THRESHOLD = 0.2
 

@@ -3,6 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 
+#: Ground truth composed from float poses is only nearly orthonormal (3DMatch's gt.log: errors up to ~6e-4), so
+#: checks of a ground-truth transform allow this much deviation from a rotation.
+GT_RIGIDITY_TOLERANCE = 1e-2
+
 
 def apply_transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Move (N, 3) points by the 4x4 rigid transform T."""

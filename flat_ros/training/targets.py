@@ -19,9 +19,8 @@ import torch
 from scipy import sparse
 from scipy.spatial import cKDTree
 
-from flat_ros.evaluation.metrics import GT_RIGIDITY_TOLERANCE
 from flat_ros.geometry.preprocess import finite_points
-from flat_ros.geometry.transforms import apply_transform, is_rigid
+from flat_ros.geometry.transforms import GT_RIGIDITY_TOLERANCE, apply_transform, is_rigid
 
 ArrayLike = np.ndarray | torch.Tensor
 
