@@ -1,8 +1,9 @@
-# Fine-tuning recipe for the indoor preset: a warm restart (lr 1.5e-4, seeds the first run never used) from
-# the weights of config/train_indoor.yaml, whose schedule had decayed to 5e-5 by its step 4 500:
-# flat-ros train --config config/train_indoor_finetune.yaml --init-weights flat_ros/weights/indoor.safetensors
+# Fine-tuning recipe for the indoor preset: a warm restart (lr 7.5e-5, seeds the first run never used) from the
+# weights of config/train_indoor.yaml (whose schedule had decayed to 5e-5 by its step 4 500), on rooms with corner
+# blocks and pillars:
+#   flat-ros train --config config/train_indoor_finetune.yaml --init-weights flat_ros/weights/indoor.safetensors
 preset: indoor
-output_dir: runs/indoor_ft
+output_dir: runs/indoor_rooms
 seed: 7
 data:
   source: simulator              # simulator | pairs (a pairs-format directory, see data_dir) | 3dmatch | kitti
@@ -16,7 +17,7 @@ data:
   augment: true
   augment_max_rotation_deg: 0    # the paper: 180 (full rotation), kept in train_indoor_paper.yaml; see the model card
 optim:
-  lr: 1.5e-4                     # three times where the first run had decayed to at its step 4 500
+  lr: 7.5e-5                     # 1.5 times where the first run had decayed to at its step 4 500 (1.5e-4 lost recall)
   weight_decay: 1.0e-6
   lr_decay: 0.95                 # multiplied per epoch
   grad_clip: 10.0

@@ -10,7 +10,7 @@ from scipy.spatial import cKDTree
 
 from flat_ros.commands import simulate
 from flat_ros.data.pairs_format import read_pairs_dir
-from flat_ros.data.scenes import MeshBuilder
+from flat_ros.data.scenes import MeshBuilder, room_structure, indoor_room
 from flat_ros.data.sensors import SpinningLidar, make_raycaster
 from flat_ros.data.simulator import (FRAGMENT_NORMAL_RADIUS, INDOOR_VOXEL, MIN_FRAGMENT_POINTS,
                                      MIN_TRANSLATION_CONSTRAINT, OUTDOOR_VOXEL, simulate_drive, simulate_pair,
@@ -191,3 +191,31 @@ def test_simulate_command_writes_pairs(tmp_path, capsys):
 def test_bad_arguments_are_clear_errors(call, message):
     with pytest.raises(ValueError, match=message):
         call()
+
+
+def test_rooms_break_the_symmetry_of_a_box():
+    """Corner blocks fill a corner (touching its two walls, floor and ceiling, inside the room), pillars stand
+    against a wall from floor to ceiling, and both are obstacles no camera is placed in; most rooms get one."""
+    size = np.array([6.0, 4.0, 2.8])
+    counted = {"blocks": 0, "pillars": 0}
+    for seed in range(30):
+        builder = MeshBuilder()
+        built = room_structure(builder, np.random.default_rng(seed), size)
+        boxes = builder.obstacle_boxes()
+        assert len(boxes) == (built["corner_block"] is not None) + built["pillars"]
+        for lo, hi in boxes:
+            assert np.all(lo >= -1e-6) and np.all(hi <= size + 1e-6)   # inside the room
+            assert lo[2] == pytest.approx(0.0, abs=1e-6) and hi[2] == pytest.approx(size[2], abs=1e-6)
+            touches = np.isclose(lo[:2], 0.0, atol=1e-6) | np.isclose(hi[:2], size[:2], atol=1e-6)
+            assert touches.any()                                      # against a wall
+        if built["corner_block"] is not None:
+            lo, hi = boxes[0]
+            touches = np.isclose(lo[:2], 0.0, atol=1e-6) | np.isclose(hi[:2], size[:2], atol=1e-6)
+            assert touches.all()                                      # in a corner: two walls
+            counted["blocks"] += 1
+        counted["pillars"] += built["pillars"]
+    assert 10 <= counted["blocks"] <= 26 and counted["pillars"] >= 20
+    room = indoor_room(np.random.default_rng(0))
+    assert room.meta["corner_block"] is not None or room.meta["pillars"] > 0
+    for lo, hi in room.obstacles:
+        assert not room.is_free((lo + hi) / 2)

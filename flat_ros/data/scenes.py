@@ -206,9 +206,31 @@ def _against_wall(rng: np.random.Generator, size: np.ndarray, inset: float = 0.3
     return placements[wall]
 
 
+def room_structure(builder: MeshBuilder, rng: np.random.Generator, size: np.ndarray) -> dict:
+    """What makes a room more than a symmetric box: sometimes a floor-to-ceiling block filling one corner (an
+    L-shaped plan: a stairwell, a duct, a built-in cupboard), and zero to three pillars or chimney breasts standing
+    out of the walls. A bare rectangular shell looks the same after a half turn, and one corner like any other:
+    fragments of it are ambiguous to every registration method (the benchmark counts such misses as ambiguous).
+    Returns what was built, for the scene's metadata."""
+    built: dict = {"corner_block": None, "pillars": 0}
+    if rng.random() < 0.6:
+        w, d = rng.uniform(0.2, 0.4) * size[0], rng.uniform(0.2, 0.4) * size[1]
+        corner = int(rng.integers(0, 4))
+        x = w / 2 if corner in (0, 3) else size[0] - w / 2
+        y = d / 2 if corner in (0, 1) else size[1] - d / 2
+        builder.box((w, d, size[2]), [x, y, size[2] / 2])
+        built["corner_block"] = [round(float(w), 3), round(float(d), 3), corner]
+    for _ in range(int(rng.integers(0, 4))):
+        depth, width = rng.uniform(0.2, 0.6), rng.uniform(0.3, 0.9)
+        centre, yaw = _against_wall(rng, size, inset=depth / 2)
+        builder.box((depth, width, size[2]), centre + [0, 0, size[2] / 2], yaw)
+        built["pillars"] += 1
+    return built
+
+
 def _furnish(builder: MeshBuilder, rng: np.random.Generator, size: np.ndarray) -> None:
-    """Place 5-14 pieces of furniture and clutter; cabinets and shelves stand against walls, the rest anywhere."""
-    for _ in range(int(rng.integers(5, 15))):
+    """Place 8-18 pieces of furniture and clutter; cabinets and shelves stand against walls, the rest anywhere."""
+    for _ in range(int(rng.integers(8, 19))):
         kind = rng.choice(["box", "table", "chair", "shelf", "cylinder", "clutter"], p=[.2, .2, .2, .15, .1, .15])
         if kind in ("box", "shelf"):
             centre, yaw = _against_wall(rng, size)
@@ -233,7 +255,8 @@ def _furnish(builder: MeshBuilder, rng: np.random.Generator, size: np.ndarray) -
 
 
 def indoor_room(rng: np.random.Generator) -> IndoorScene:
-    """A furnished room of 3-8 m by 3-8 m by 2.4-3.2 m with openings and, sometimes, a partition wall."""
+    """A furnished room of 3-8 m by 3-8 m by 2.4-3.2 m with openings and, sometimes, a partition wall, a corner
+    block and pillars."""
     size = np.array([rng.uniform(3.0, 8.0), rng.uniform(3.0, 8.0), rng.uniform(2.4, 3.2)])
     builder = MeshBuilder()
     t = 0.1
@@ -254,9 +277,10 @@ def indoor_room(rng: np.random.Generator) -> IndoorScene:
         _wall_with_openings(builder, np.array([x, 0.0, 0.0]), np.array([0, 1.0, 0]), length, size[2], t,
                             [(door_at, door_at + 0.9, 0.0, 2.05)], solid=True)
     # Walls, floor and ceiling are not obstacles for camera placement; the room bounds take care of them.
+    structure = room_structure(builder, rng, size)
     _furnish(builder, rng, size)
     return IndoorScene(builder.build(), np.zeros(3), size, builder.obstacle_boxes(),
-                       {"room_size": size.round(3).tolist(), "partition": bool(partition)})
+                       {"room_size": size.round(3).tolist(), "partition": bool(partition), **structure})
 
 
 # ---------------------------------------------------------------------------------------------------------- outdoor

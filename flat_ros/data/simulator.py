@@ -309,14 +309,16 @@ def _default_lidar() -> SpinningLidar:
 
 def simulate_pair(kind: str, seed: int, overlap_range: tuple[float, float] = (0.1, 0.9), *,
                   separation_range_m: tuple[float, float] = (0.0, 60.0), frames: int = 5,
-                  lidar: SpinningLidar | None = None, max_attempts: int = 16) -> SimPair:
+                  lidar: SpinningLidar | None = None, max_attempts: int = 48) -> SimPair:
     """One pair of ``kind`` 'indoor' (fused RGB-D fragments) or 'outdoor' (LiDAR scans), deterministic from ``seed``.
 
     The overlap goal is drawn uniformly from ``overlap_range``; the returned pair's measured overlap (fraction of
     source points with a target point within 2 voxels after the ground truth; voxels of 2.5 cm indoor, 0.3 m
     outdoor) lies in that range. Outdoor pairs are ``separation_range_m`` apart along the road (use (10, 60) for the
-    KITTI protocol); indoor fragments fuse ``frames`` depth frames. Raises RuntimeError when no viewpoint gives an
-    overlap in range (narrow ranges far from what the scene allows).
+    KITTI protocol); indoor fragments fuse ``frames`` depth frames. Viewpoints are drawn again up to ``max_attempts``
+    times (cluttered rooms at 10-30 % overlap need up to about 20); attempts are sequential, so a pair found early
+    is the same whatever the limit. Raises RuntimeError when no viewpoint gives an overlap in range (narrow ranges
+    far from what the scene allows).
     """
     if kind not in KINDS:
         raise ValueError(f"simulate_pair: kind must be one of {KINDS}, got {kind!r}")
