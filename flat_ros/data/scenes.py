@@ -209,9 +209,11 @@ def _against_wall(rng: np.random.Generator, size: np.ndarray, inset: float = 0.3
 def room_structure(builder: MeshBuilder, rng: np.random.Generator, size: np.ndarray) -> dict:
     """What makes a room more than a symmetric box: sometimes a floor-to-ceiling block filling one corner (an
     L-shaped plan: a stairwell, a duct, a built-in cupboard), and zero to three pillars or chimney breasts standing
-    out of the walls. A bare rectangular shell looks the same after a half turn, and one corner like any other:
-    fragments of it are ambiguous to every registration method (the benchmark counts such misses as ambiguous).
-    Returns what was built, for the scene's metadata."""
+    out of the walls; returns what was built, for the scene's metadata.
+
+    A bare rectangular shell looks the same after a half turn, and one corner like any other: in box rooms most
+    misses of every method were turns by 90 or 180 degrees (see the indoor model card).
+    """
     built: dict = {"corner_block": None, "pillars": 0}
     if rng.random() < 0.6:
         w, d = rng.uniform(0.2, 0.4) * size[0], rng.uniform(0.2, 0.4) * size[1]

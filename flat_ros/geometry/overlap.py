@@ -23,8 +23,10 @@ def overlap_ratio(source: np.ndarray, target: np.ndarray, T_target_source: np.nd
 
 def overlap_ratios(source: np.ndarray, target: np.ndarray, transforms: Sequence[np.ndarray], radius: float,
                    max_points: int | None = None) -> list[float]:
-    """``overlap_ratio`` under each of several transforms, on one search structure and one source subset (so that
-    the ratios compare point for point: how well an estimate fits against how well the ground truth does)."""
+    """``overlap_ratio`` under each of several transforms, on one search structure and one source subset.
+
+    The ratios then compare point for point: how well an estimate fits against how well the ground truth does.
+    """
     source = _as_cloud(source, "source")
     target = _as_cloud(target, "target")
     if not (np.isfinite(radius) and radius > 0):
