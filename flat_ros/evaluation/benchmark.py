@@ -165,31 +165,44 @@ def _sampled_scores(result: RegistrationResult, pair: PairSpec, source: np.ndarr
 def score_result(pair: PairSpec, source: np.ndarray, target: np.ndarray, result: RegistrationResult, seconds: float,
                  inlier_threshold: float | None = None, samples: Sequence[int] = (),
                  ransac: RansacSettings | None = None) -> PairRecord:
-    """Score one registration result against the pair's ground truth.
+    """Score one registration result against the pair's ground truth (``score_results`` for a single result)."""
+    return score_results(pair, source, target, [(result, seconds)], inlier_threshold, samples, ransac)[0]
 
-    ``inlier_threshold`` overrides the protocol's; ``samples`` (with ``ransac``) adds the sampled scores for
-    methods in PUTATIVE_METHODS. A failed result is scored by its (identity) transform and never succeeds; its
-    inlier ratio is 0 (no correspondences), n/a only for CORRESPONDENCE_FREE_METHODS.
+
+def score_results(pair: PairSpec, source: np.ndarray, target: np.ndarray,
+                  timed_results: Sequence[tuple[RegistrationResult, float]], inlier_threshold: float | None = None,
+                  samples: Sequence[int] = (), ransac: RansacSettings | None = None) -> list[PairRecord]:
+    """Score the (result, seconds) of several methods on one pair against its ground truth.
+
+    The fitness of every estimate and of the ground truth is measured in one pass (one search structure over the
+    target, the ground truth's once). ``inlier_threshold`` overrides the protocol's; ``samples`` (with ``ransac``)
+    adds the sampled scores for methods in PUTATIVE_METHODS. A failed result is scored by its (identity)
+    transform and never succeeds; its inlier ratio is 0 (no correspondences), n/a only for
+    CORRESPONDENCE_FREE_METHODS.
     """
     protocol = protocol_for_category(pair.category)
     threshold = protocol.inlier_threshold if inlier_threshold is None else inlier_threshold
-    T, T_gt = np.asarray(result.T_target_source, dtype=np.float64), pair.T_target_source
-    errors = rre_deg(T, T_gt), rte(T, T_gt), registration_rmse(T, T_gt, source)
-    fitness, fitness_gt = overlap_ratios(source, target, [T, T_gt], threshold, FITNESS_POINTS)
-    corr = result.correspondences
-    free = result.method in CORRESPONDENCE_FREE_METHODS
-    ratio = None if free else inlier_ratio(corr.source, corr.target, T_gt, threshold)
-    sampled = {}
-    if samples and result.method in PUTATIVE_METHODS:
-        if ransac is None:
-            raise ValueError("sampled scores need RANSAC settings")
-        sampled = _sampled_scores(result, pair, source, protocol, threshold, samples, ransac)
-    return PairRecord(id=pair.id, category=pair.category, method=result.method, T_target_source=T,
-                      seconds=seconds, rre=errors[0], rte=errors[1], rmse=errors[2],
-                      success=bool(result.success and protocol.success(*errors)), inlier_ratio=ratio,
-                      num_correspondences=len(corr), status=result.status, reason=result.reason,
-                      protocol=protocol.name, fitness=fitness, fitness_gt=fitness_gt, sampled=sampled,
-                      warnings=list(result.warnings))
+    T_gt = pair.T_target_source
+    estimates = [np.asarray(result.T_target_source, dtype=np.float64) for result, _ in timed_results]
+    fitness_gt, *fitnesses = overlap_ratios(source, target, [T_gt, *estimates], threshold, FITNESS_POINTS)
+    records = []
+    for (result, seconds), T, fitness in zip(timed_results, estimates, fitnesses):
+        errors = rre_deg(T, T_gt), rte(T, T_gt), registration_rmse(T, T_gt, source)
+        corr = result.correspondences
+        free = result.method in CORRESPONDENCE_FREE_METHODS
+        ratio = None if free else inlier_ratio(corr.source, corr.target, T_gt, threshold)
+        sampled = {}
+        if samples and result.method in PUTATIVE_METHODS:
+            if ransac is None:
+                raise ValueError("sampled scores need RANSAC settings")
+            sampled = _sampled_scores(result, pair, source, protocol, threshold, samples, ransac)
+        records.append(PairRecord(
+            id=pair.id, category=pair.category, method=result.method, T_target_source=T, seconds=seconds,
+            rre=errors[0], rte=errors[1], rmse=errors[2], success=bool(result.success and protocol.success(*errors)),
+            inlier_ratio=ratio, num_correspondences=len(corr), status=result.status, reason=result.reason,
+            protocol=protocol.name, fitness=fitness, fitness_gt=fitness_gt, sampled=sampled,
+            warnings=list(result.warnings)))
+    return records
 
 
 def run_benchmark(pairs: Sequence[PairSpec], registrars: Sequence[Registrar], inlier_threshold: float | None = None,
@@ -200,11 +213,12 @@ def run_benchmark(pairs: Sequence[PairSpec], registrars: Sequence[Registrar], in
     for pair in pairs:
         source = load_cloud(pair.source, trusted=trusted)
         target = load_cloud(pair.target, trusted=trusted)
+        timed_results = []
         for registrar in registrars:
             start = time.perf_counter()
             result = registrar.register(source, target)
-            seconds = time.perf_counter() - start
-            record = score_result(pair, source, target, result, seconds, inlier_threshold, samples, ransac)
+            timed_results.append((result, time.perf_counter() - start))
+        for record in score_results(pair, source, target, timed_results, inlier_threshold, samples, ransac):
             records.append(record)
             if progress is not None:
                 progress(record)
