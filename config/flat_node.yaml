@@ -8,7 +8,7 @@
     preset: indoor                # indoor | outdoor | path to a preset YAML
     weights: ''                   # '' = the preset's shipped weights
     device: auto                  # auto | cpu | cuda | cuda:N
-    refinement: none              # none | kiss_icp | open3d
+    refinement: ''                # '' = the preset's (open3d, verified) | none | kiss_icp | open3d
     # preprocessing (0 = the preset's value)
     voxel_size: 0.0               # m
     max_points: 0

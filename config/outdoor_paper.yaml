@@ -67,7 +67,8 @@ estimation:
   ransac_distance: 0.3
   ransac_top_k: 0                  # RANSAC on the k best-scored correspondences (0: all; the paper samples 5000..250)
 refinement:
-  method: none                     # none | kiss_icp | open3d
+  method: open3d                   # none | kiss_icp | open3d (the default of every tool and the node)
+  verify: true                     # keep ICP's transform only if it fits at least as closely as its start
   open3d_variant: point_to_plane   # point_to_plane | gicp (method open3d)
   max_iterations: 50               # ICP iterations (both back ends)
   kiss_max_points_per_voxel: 20    # KISS-ICP voxel hash map capacity

@@ -95,7 +95,9 @@ def test_registrar_with_weights_is_trained_and_reproducible(saved):
         results.append(registrar.register(source, target))
     for result in results:
         assert UNTRAINED_WARNING not in result.warnings
-    np.testing.assert_array_equal(results[0].T_target_source, results[1].T_target_source)
+    np.testing.assert_array_equal(results[0].T_learned, results[1].T_learned)
+    # the preset's ICP refinement sums over open3d's threads, in whatever order they finish: equal to rounding
+    np.testing.assert_allclose(results[0].T_target_source, results[1].T_target_source, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(results[0].correspondences.source, results[1].correspondences.source)
     np.testing.assert_array_equal(results[0].correspondences.scores, results[1].correspondences.scores)
 

@@ -281,6 +281,31 @@ def test_refine_accepts_a_nearly_rigid_start(room_pair, refinement_cfg):
         refine(source, target, np.diag([1.0, 1.0, 1.01, 1.0]), "kiss_icp", refinement_cfg)
 
 
+def test_verification_keeps_the_start_when_icp_drifts_to_a_looser_fit(room_pair, refinement_cfg):
+    # Two halves of the room that overlap by a metre, started at the truth: with a 1 m correspondence distance the
+    # points without a counterpart pull ICP away (the drift GeoTransformer-style pipelines see on low overlap).
+    source, target, T = room_pair
+    source = source[apply_transform(T, source)[:, 0] < 2.5]
+    target = target[target[:, 0] > 1.5]
+    wide = dict(refinement_cfg, max_correspondence_distance=1.0)
+    drifted = refine(source, target, T, "open3d", dict(wide, verify=False))
+    assert not drifted.kept_initial and drifted.translation_change > 0.2
+    assert drifted.close_fit_after < drifted.close_fit_before - 0.05
+    kept = refine(source, target, T, "open3d", dict(wide, verify=True))
+    assert kept.kept_initial
+    np.testing.assert_allclose(kept.T_after, T, atol=1e-9)
+    assert kept.translation_change < 1e-9 and kept.rotation_change_deg < 1e-6
+    assert (kept.close_fit_before, kept.close_fit_after) == (drifted.close_fit_before, drifted.close_fit_after)
+    _assert_valid_covariance(kept.covariance)
+    # from a small perturbation the same check lets ICP's closer fit through
+    start = make_transform(axis_angle_to_matrix(np.radians(2.0) * np.array([0.0, 0.6, 0.8])),
+                           np.array([0.03, -0.02, 0.0])) @ T
+    converged = refine(source, target, start, "open3d", dict(refinement_cfg, max_correspondence_distance=0.1,
+                                                             verify=True))
+    assert not converged.kept_initial and converged.close_fit_after > converged.close_fit_before
+    assert translation_error(converged.T_after[:3, 3], T[:3, 3]) < 0.02
+
+
 @pytest.mark.parametrize("method", ["kiss_icp", "open3d"])
 def test_plane_covariance_is_large_along_unobservable_directions(refinement_cfg, method):
     rng = np.random.default_rng(6)
@@ -332,12 +357,13 @@ def test_refine_rejects_bad_input(room_pair, refinement_cfg):
 def test_refine_on_real_pairs_returns_to_the_same_alignment(real_pairs_dir, pair_id, preset, rotvec_deg, shift,
                                                             method):
     """From a perturbed ground truth, ICP must land where it lands from the ground truth itself (the shared ground
-    truth is good to a few centimetres only, so ICP from it is the reference)."""
+    truth is good to a few centimetres only, so ICP from it is the reference). ICP itself is under test: without
+    verification, which would keep the ground truth where it fits a little more closely than ICP's minimum."""
     pair = next(p for p in json.loads((real_pairs_dir / "pairs.json").read_text()) if p["id"] == pair_id)
     source = np.load(real_pairs_dir / pair["source"])
     target = np.load(real_pairs_dir / pair["target"])
     T = np.asarray(pair["T_target_source"])
-    cfg = load_config(preset)["refinement"]
+    cfg = dict(load_config(preset)["refinement"], verify=False)
     perturbation = make_transform(axis_angle_to_matrix(np.radians(rotvec_deg)), np.asarray(shift))
     reference = refine(source, target, T, method, cfg)
     info = refine(source, target, perturbation @ T, method, cfg)

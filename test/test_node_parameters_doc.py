@@ -51,7 +51,8 @@ def test_descriptor_describes_and_bounds_each_parameter(spec: parameters.ParamSp
 def test_registrar_arguments_follow_the_parameters() -> None:
     values = {spec.name: spec.default for spec in SPECS}
     assert parameters.registrar_kwargs(values) == {"method": "flat", "preset": "indoor", "weights": None,
-                                                   "device": "auto", "refine": "none"}
+                                                   "device": "auto", "refine": None}   # None: the preset's
+    assert parameters.registrar_kwargs({**values, "refinement": "kiss_icp"})["refine"] == "kiss_icp"
     tuned = {**values, "voxel_size": 0.3, "tau_c": 0.2, "range_crop_min": 1.0, "range_crop_max": 50.0,
              "estimator": "ransac"}
     assert parameters.registrar_kwargs(tuned)["overrides"] == {

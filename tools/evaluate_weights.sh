@@ -10,7 +10,8 @@
 # (10-60 m apart, overlap 10-90 %, 24 pairs, seeds 1 200 000+, much harder than KITTI).
 # indoor sets: "match" (overlap 30-90 %, 96 pairs, seeds 1 000 000+) and "lomatch" (10-30 %, 96 pairs, seeds
 # 1 100 000+). The sets the targets are read on hold 96 pairs, so that one failure moves the recall by 1 %.
-# REFINE (none | kiss_icp | open3d, default none) is FLAT's ICP refinement (`flat-ros benchmark --refine`).
+# REFINE (preset | none | kiss_icp | open3d, default preset: the preset's refinement.method) is FLAT's ICP
+# refinement (`flat-ros benchmark --refine`).
 # Writes OUT_DIR/SET.md (the summary) and OUT_DIR/SET.json (one object per pair and method); the sets are cached
 # in OUT_DIR/sets.
 set -euo pipefail
@@ -18,7 +19,9 @@ cd "$(dirname "$0")/.."
 preset=${1:?usage: tools/evaluate_weights.sh indoor|outdoor [WEIGHTS] [OUT_DIR] [REFINE]}
 weights=${2:-flat_ros/weights/$preset.safetensors}
 out=${3:-out/eval_$preset}
-refine=${4:-none}
+refine=${4:-preset}
+refine_args=()
+[ "$refine" = preset ] || refine_args=(--refine "$refine")
 cli=.venv/bin/flat-ros
 case "$preset" in
     indoor|outdoor) ;;
@@ -64,7 +67,7 @@ else
 fi
 
 for set in "${sets[@]}"; do
-    "$cli" benchmark "$out/sets/$set" --preset "$preset" --weights "$weights" --refine "$refine" --baselines \
+    "$cli" benchmark "$out/sets/$set" --preset "$preset" --weights "$weights" "${refine_args[@]}" --baselines \
         --out "$out/$set.json" > "$out/$set.md"
     echo "== $set ($out/$set.md)"
     grep -E '^\| (flat|fpfh_ransac|icp) \|' "$out/$set.md" | head -3

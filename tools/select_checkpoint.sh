@@ -7,16 +7,19 @@
 #
 #   tools/select_checkpoint.sh indoor|outdoor RUN_DIR [MIN_STEP] [REFINE]
 #
-# REFINE (none | kiss_icp | open3d, default none) is FLAT's ICP refinement. Prints one line per snapshot (step,
-# IR, FMR, RR) and the best (ties go to the later, longer-trained one); results in RUN_DIR/selection96[_REFINE]/
-# (the first 24 pairs are the 24-pair set of earlier sessions, whose results are in RUN_DIR/selection/).
+# REFINE (preset | none | kiss_icp | open3d, default preset: the preset's refinement.method) is FLAT's ICP
+# refinement. Prints one line per snapshot (step, IR, FMR, RR) and the best (ties go to the later, longer-trained
+# one); results in RUN_DIR/selection96_REFINE/, or RUN_DIR/selection96/ for none (the first 24 pairs are the
+# 24-pair set of earlier sessions, whose results are in RUN_DIR/selection/).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 usage="usage: tools/select_checkpoint.sh indoor|outdoor RUN_DIR [MIN_STEP] [REFINE]"
 preset=${1:?$usage}
 run=${2:?$usage}
 min_step=${3:-0}
-refine=${4:-none}
+refine=${4:-preset}
+refine_args=()
+[ "$refine" = preset ] || refine_args=(--refine "$refine")
 cli=.venv/bin/flat-ros
 [ -x "$cli" ] || { echo "run 'make setup' first (no $cli)" >&2; exit 2; }
 out=$run/selection96
@@ -37,7 +40,7 @@ for weights in $(ls "$run"/snapshots/step_*.safetensors | sort -V); do
     step=$(basename "$weights" .safetensors); step=${step#step_}
     [ "$step" -ge "$min_step" ] || continue
     [ -f "$out/step_$step.json" ] || "$cli" benchmark "$out/set" --preset "$preset" --weights "$weights" \
-        --refine "$refine" --out "$out/step_$step.json" > "$out/step_$step.md" 2> "$out/step_$step.log"
+        "${refine_args[@]}" --out "$out/step_$step.json" > "$out/step_$step.md" 2> "$out/step_$step.log"
     # the summary row of FLAT: | flat | pairs | IR | FMR | RR | ...
     row=$(grep -m1 -E '^\| flat \| [0-9]+ \|' "$out/step_$step.md")
     recall=$(echo "$row" | awk -F'|' '{gsub(/ /, "", $6); print $6}')

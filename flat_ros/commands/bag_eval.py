@@ -49,7 +49,8 @@ def add_registrar_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="outdoor", help="indoor | outdoor | path to a preset YAML")
     parser.add_argument("--weights", default=None, help="weights file (default: the preset's shipped weights)")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
-    parser.add_argument("--refine", default="none", choices=("none", "kiss_icp", "open3d"))
+    parser.add_argument("--refine", default=None, choices=("none", "kiss_icp", "open3d"),
+                        help="ICP refinement of FLAT's estimate (default: the preset's refinement.method)")
     parser.add_argument("--voxel-size", type=float, default=None, help="fpfh_ransac voxel (m; default by preset)")
     parser.add_argument("--max-rre", type=float, default=None,
                         help="success bound on rotation error, degrees (default: the preset's protocol: "

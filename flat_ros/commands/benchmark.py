@@ -24,7 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", default="flat", choices=METHODS)
     parser.add_argument("--weights", default=None, help="FLAT weights file (default: the preset's shipped weights)")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
-    parser.add_argument("--refine", default="none", choices=("none", "kiss_icp", "open3d"))
+    parser.add_argument("--refine", default=None, choices=("none", "kiss_icp", "open3d"),
+                        help="ICP refinement of FLAT's estimate (default: the preset's refinement.method)")
     parser.add_argument("--baselines", action="store_true",
                         help="also score FPFH+RANSAC and point-to-plane ICP from identity in the same run")
     parser.add_argument("--samples", type=int, nargs="+", default=list(SAMPLE_COUNTS),

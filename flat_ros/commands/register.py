@@ -22,7 +22,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="indoor", help="indoor | outdoor | path to a preset YAML")
     parser.add_argument("--weights", default=None, help="weights file (default: the preset's shipped weights)")
     parser.add_argument("--method", default="flat", choices=METHODS)
-    parser.add_argument("--refine", default="none", choices=("none", "kiss_icp", "open3d"))
+    parser.add_argument("--refine", default=None, choices=("none", "kiss_icp", "open3d"),
+                        help="ICP refinement of FLAT's estimate (default: the preset's refinement.method)")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
     parser.add_argument("--trusted", action="store_true", help="allow pickled 3DMatch .pth files (trusted only)")
     parser.add_argument("--json", action="store_true", help="print exactly one JSON object on the last line")

@@ -9,13 +9,14 @@ METHODS = ("flat", "fpfh_ransac", "icp")
 
 
 def build_registrar(method: str = "flat", preset: str = "indoor", weights: str | None = None,
-                    device: str = "auto", refine: str = "none", **options: Any) -> Registrar:
+                    device: str = "auto", refine: str | None = None, **options: Any) -> Registrar:
     """A registrar for ``method`` ('flat', 'fpfh_ransac' or 'icp' from identity), configured from ``preset``.
 
     ``fpfh_ransac`` takes its voxel size from ``options['voxel_size']``, else 5 cm indoor / 0.5 m outdoor; the
-    classical baselines have no refinement stage, so ``refine`` other than 'none' is an error for them.
+    classical baselines have no refinement stage, so ``refine`` other than 'none' is an error for them (None: FLAT
+    takes the preset's ``refinement.method``).
     """
-    if method != "flat" and refine != "none":
+    if method != "flat" and refine not in (None, "none"):
         raise ValueError(f"refinement '{refine}' is only available with method 'flat' ('{method}' has none)")
     if method == "fpfh_ransac":
         from flat_ros.registration.baseline import FpfhRansacRegistrar

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from flat_ros.config import load_config, resolve_weights
+from flat_ros.config import config_value, load_config, resolve_weights
 from flat_ros.geometry.preprocess import cap_points, preprocess_cloud
 from flat_ros.geometry.pyramid import Pyramid, build_pyramid
 from flat_ros.model.checkpoint import load_weights
@@ -63,14 +63,19 @@ class FlatRegistrar:
     name = "flat"
 
     def __init__(self, preset: str = "indoor", weights: str | Path | None = None, device: str = "auto",
-                 refine: str = "none", overrides: dict[str, Any] | None = None, seed: int = 0,
+                 refine: str | None = None, overrides: dict[str, Any] | None = None, seed: int = 0,
                  parallel_clouds: bool | None = None) -> None:
-        """``parallel_clouds``: process the two clouds side by side on two CPU threads, PyTorch's intra-op threads
-        set to one meanwhile (same results; None = on a CPU device with at least two usable cores)."""
+        """``refine``: the ICP refinement (None = the preset's ``refinement.method``). ``parallel_clouds``: process
+        the two clouds side by side on two CPU threads, PyTorch's intra-op threads set to one meanwhile (same
+        results; None = on a CPU device with at least two usable cores)."""
+        self.cfg = load_config(preset, overrides)
+        if refine is None:
+            refine = str(config_value(self.cfg["refinement"], "refinement", "method"))
         if refine not in REFINE_METHODS:
             raise ValueError(f"unknown refinement '{refine}'; choose one of {', '.join(REFINE_METHODS)}")
-        self.cfg = load_config(preset, overrides)
         self.refine_method = refine
+        if refine != "none":   # a preset from before verification existed fails here, not on the first pair
+            config_value(self.cfg["refinement"], "refinement", "verify")
         self.seed = seed
         self.torch_device = select_device(device)
         self.device = str(self.torch_device)
@@ -171,6 +176,10 @@ class FlatRegistrar:
             with timer.stage("refinement"):
                 refinement = refine(src, tgt, T_learned, self.refine_method, self.cfg["refinement"])
             T_final = refinement.T_after
+            if refinement.kept_initial:
+                warnings.append(f"{self.refine_method} refinement not kept: it fits the clouds less closely "
+                                f"({refinement.close_fit_after:.3f} of the source within a voxel, against "
+                                f"{refinement.close_fit_before:.3f} for the learned estimate)")
         inliers = int(inlier_mask.sum())
         confidence = float(inliers / max(len(corr), 1)) * min(1.0, inliers / 50.0)
         result = RegistrationResult(

@@ -25,7 +25,8 @@ class IcpRegistrar:
 
     def __init__(self, preset: str = "indoor") -> None:
         cfg = load_config(preset)
-        self.settings: dict[str, Any] = {**cfg["refinement"], "open3d_variant": "point_to_plane"}
+        # plain ICP: verification would compare it with the identity start, which is not what the baseline shows
+        self.settings: dict[str, Any] = {**cfg["refinement"], "open3d_variant": "point_to_plane", "verify": False}
         self.min_points = int(cfg["preprocessing"]["min_points"])
         self.device = "cpu"
 

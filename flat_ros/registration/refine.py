@@ -11,6 +11,12 @@ Both work on the clouds voxel-downsampled at ``refinement.voxel_size`` and repor
 fitness (fraction of source points with a target point within the correspondence distance) and inlier RMSE, how
 far the refinement moved the estimate, and a 6x6 covariance.
 
+Verification (``refinement.verify``): ICP only looks for a nearby minimum of its own cost, and from a wrong start
+(or with a wide correspondence distance on a low-overlap pair) that minimum can fit the clouds worse than the start
+did. With verification on, ICP's transform is kept only if its close fit (fraction of source points within one
+voxel of a target point: a tighter test than the correspondence distance, which a drifting ICP can still satisfy)
+is at least that of the start; otherwise the start is handed on and ``kept_initial`` says so.
+
 Covariance: the inverse of the Gauss-Newton information H = J^T J / sigma^2 of the point-to-plane residuals
 r = n . (R p + t - q) over the correspondences at the solution, for a small motion applied on the left of the
 estimate (in the target frame) in ROS order x y z roll pitch yaw: the Jacobian row is [n, (R p + t) x n] and
@@ -30,6 +36,7 @@ from kiss_icp.registration import Registration
 from scipy.spatial import cKDTree
 
 from flat_ros.config import config_value
+from flat_ros.geometry.overlap import overlap_ratios
 from flat_ros.geometry.transforms import (apply_transform, invert_transform, is_rigid, rotation_error_deg,
                                           translation_error)
 from flat_ros.registration.result import COVARIANCE_CAP, COVARIANCE_FLOOR, RefinementInfo
@@ -129,7 +136,8 @@ def refine(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, method: s
     """Refine T_target_source from ``T_init`` with ICP ``method`` ('kiss_icp' or 'open3d').
 
     ``cfg`` is the preset's ``refinement`` section (keys ``max_correspondence_distance``, ``voxel_size``,
-    ``max_iterations``, ``open3d_variant``, ``kiss_max_points_per_voxel``, ``kiss_convergence_criterion``).
+    ``max_iterations``, ``open3d_variant``, ``kiss_max_points_per_voxel``, ``kiss_convergence_criterion``,
+    ``verify``).
     Raises ValueError for an unknown method, a non-rigid T_init or clouds with too few finite points. A T_init
     that is rigid to RIGID_TOLERANCE has its rotation re-orthonormalised before ICP starts (``T_before`` records
     it as given).
@@ -150,10 +158,16 @@ def refine(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, method: s
         if len(cloud.points) < MIN_POINTS:
             raise ValueError(f"{name} cloud has {len(cloud.points)} points after {voxel_size} m voxels, "
                              f"refinement needs at least {MIN_POINTS}")
+    verify = bool(config_value(cfg, SECTION, "verify"))
     align = _align_kiss_icp if method == "kiss_icp" else _align_open3d
-    T_after = np.asarray(align(source_down, target_down, _orthonormalised(T_before), cfg), dtype=np.float64)
-    if not is_rigid(T_after, tol=RIGID_TOLERANCE):
+    T_start = _orthonormalised(T_before)
+    T_icp = np.asarray(align(source_down, target_down, T_start, cfg), dtype=np.float64)
+    if not is_rigid(T_icp, tol=RIGID_TOLERANCE):
         raise ValueError(f"{method} refinement returned a non-rigid transform")
+    close_fit_before, close_fit_after = overlap_ratios(np.asarray(source_down.points), np.asarray(target_down.points),
+                                                       [T_start, T_icp], voxel_size)
+    kept_initial = verify and close_fit_after < close_fit_before
+    T_after = T_start if kept_initial else T_icp
     evaluation = o3reg.evaluate_registration(source_down, target_down, max_distance, T_after)
     covariance = gauss_newton_covariance(np.asarray(source_down.points), np.asarray(target_down.points),
                                          np.asarray(target_down.normals), T_after, max_distance)
@@ -161,4 +175,6 @@ def refine(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, method: s
     return RefinementInfo(method=method, T_before=T_before, T_after=T_after, fitness=float(evaluation.fitness),
                           rmse=float(evaluation.inlier_rmse), covariance=covariance,
                           translation_change=translation_error(T_after[:3, 3], T_before[:3, 3]),
-                          rotation_change_deg=rotation_error_deg(delta[:3, :3], np.eye(3)))
+                          rotation_change_deg=rotation_error_deg(delta[:3, :3], np.eye(3)),
+                          close_fit_before=close_fit_before, close_fit_after=close_fit_after,
+                          kept_initial=kept_initial)

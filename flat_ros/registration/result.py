@@ -30,7 +30,13 @@ class Correspondences:
 
 @dataclass
 class RefinementInfo:
-    """What an ICP refinement did to the learned estimate."""
+    """What an ICP refinement did to the learned estimate.
+
+    ``T_after`` is the transform the stage hands on: ICP's, or ``T_before`` when verification found that ICP's fit
+    the clouds less closely (``kept_initial``). ``fitness``, ``rmse``, the changes and the covariance describe
+    ``T_after``; ``close_fit_before`` / ``close_fit_after`` are the fractions of source points within one voxel of
+    a target point under the start and under ICP's own result.
+    """
 
     method: str
     T_before: np.ndarray
@@ -40,6 +46,9 @@ class RefinementInfo:
     covariance: np.ndarray
     translation_change: float
     rotation_change_deg: float
+    close_fit_before: float
+    close_fit_after: float
+    kept_initial: bool
 
 
 @dataclass
@@ -124,7 +133,8 @@ class RegistrationResult:
             r = self.refinement
             out["refinement"] = {"method": r.method, "fitness": r.fitness, "rmse": r.rmse,
                                  "translation_change": r.translation_change,
-                                 "rotation_change_deg": r.rotation_change_deg}
+                                 "rotation_change_deg": r.rotation_change_deg, "close_fit_before": r.close_fit_before,
+                                 "close_fit_after": r.close_fit_after, "kept_initial": r.kept_initial}
         return out
 
 

@@ -19,7 +19,7 @@ from flat_ros.quality import QualityThresholds
 from flat_ros.registration.factory import METHODS
 
 Value = bool | int | float | str
-REFINEMENTS = ("none", "kiss_icp", "open3d")
+REFINEMENTS = ("", "none", "kiss_icp", "open3d")
 ESTIMATORS = ("", "lgr", "ransac", "seeded_ransac")
 _DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 
@@ -74,7 +74,8 @@ SPECS: tuple[ParamSpec, ...] = (
     _spec("preset", "indoor", "model", "Preset name (indoor, outdoor) or path to a preset YAML file."),
     _spec("weights", "", "model", "Weights file; empty: the preset's shipped weights."),
     _spec("device", "auto", "model", "Inference device: auto (CUDA when available), cpu, cuda or cuda:N."),
-    _spec("refinement", "none", "model", "ICP refinement after the learned estimate.", choices=REFINEMENTS),
+    _spec("refinement", "", "model", "ICP refinement after the learned estimate (flat); empty: the preset's.",
+          choices=REFINEMENTS),
     # preprocessing
     _spec("voxel_size", 0.0, "preprocessing", "Input voxel size (m); 0: the preset's.", low=0.0, high=10.0),
     _spec("max_points", 0, "preprocessing", "Cap on points after voxelisation (flat); 0: the preset's.",
@@ -206,7 +207,7 @@ def registrar_kwargs(values: dict[str, Value]) -> dict[str, Any]:
     """Arguments of ``build_registrar`` for the parameters; a sentinel (0, -1, empty) keeps the preset's value."""
     kwargs: dict[str, Any] = {"method": values["method"], "preset": values["preset"],
                               "weights": values["weights"] or None, "device": values["device"],
-                              "refine": values["refinement"]}
+                              "refine": values["refinement"] or None}
     if values["method"] != "flat":
         kwargs["refine"] = "none"  # the baselines have no refinement stage (flat_only_settings warns)
     if values["method"] == "fpfh_ransac":
@@ -240,7 +241,7 @@ def flat_only_settings(values: dict[str, Value]) -> list[str]:
     if values["method"] == "flat":
         return []
     unset = {"max_points": 0, "range_crop_max": 0.0, "tau_c": -1.0, "max_correspondences": 0, "estimator": "",
-             "refinement": "none", "weights": ""}
+             "refinement": "", "weights": ""}
     return [name for name, default in unset.items() if values[name] != default]
 
 
