@@ -281,6 +281,17 @@ def test_refine_accepts_a_nearly_rigid_start(room_pair, refinement_cfg):
         refine(source, target, np.diag([1.0, 1.0, 1.01, 1.0]), "kiss_icp", refinement_cfg)
 
 
+def test_icp_that_leaves_the_target_is_an_error_not_a_transform(room_pair, refinement_cfg):
+    # Halves of the room that do not overlap at all: open3d's ICP finds no correspondences and wanders off (by about
+    # 1e9 m here); with or without verification that is reported, never handed on as an estimate.
+    source, target, T = room_pair
+    source = source[apply_transform(T, source)[:, 0] < 2.0]
+    target = target[target[:, 0] > 2.0]
+    for verify in (False, True):
+        with pytest.raises(ValueError, match="refinement diverged"):
+            refine(source, target, T, "open3d", dict(refinement_cfg, verify=verify))
+
+
 def test_verification_keeps_the_start_when_icp_drifts_to_a_looser_fit(room_pair, refinement_cfg):
     # Two halves of the room that overlap by a metre, started at the truth: with a 1 m correspondence distance the
     # points without a counterpart pull ICP away (the drift GeoTransformer-style pipelines see on low overlap).

@@ -129,6 +129,14 @@ class FlatRegistrar:
         _check_superpoints(pyramid, name)
         return cloud, pyramid
 
+    def _failure(self, reason: str, timer: StageTimer, warnings: list[str], num_source_points: int,
+                 num_target_points: int) -> RegistrationResult:
+        """A failed result with the reason, the stage timings so far and the warnings collected."""
+        result = RegistrationResult.failed(reason, self.name, self.device, timer.seconds, num_source_points,
+                                           num_target_points)
+        result.warnings = warnings
+        return result
+
     def register(self, source: np.ndarray, target: np.ndarray,
                  initial_guess: np.ndarray | None = None) -> RegistrationResult:
         """Estimate T_target_source.
@@ -145,11 +153,8 @@ class FlatRegistrar:
                 (src, pyr_src), (tgt, pyr_tgt) = self.runner.both(
                     self.cloud_pyramid, (source, "source", source_warnings), (target, "target", target_warnings))
         except InvalidCloudError as error:
-            result = RegistrationResult.failed(str(error), self.name, self.device, timer.seconds,
-                                               num_source_points=_num_rows(source),
-                                               num_target_points=_num_rows(target))
-            result.warnings = warnings + source_warnings + target_warnings
-            return result
+            return self._failure(str(error), timer, warnings + source_warnings + target_warnings,
+                                 _num_rows(source), _num_rows(target))
         warnings += source_warnings + target_warnings
         with torch.inference_mode(), intra_op_threads(1 if self.runner.parallel else None):
             output = self.model(pyr_src, pyr_tgt, timer=timer, runner=self.runner)
@@ -159,10 +164,8 @@ class FlatRegistrar:
         with timer.stage("estimation"):
             estimate = estimate_transform(corr, patch, self.cfg["estimation"], seed=self.seed)
         if estimate is None and (initial_guess is None or self.refine_method == "none"):
-            result = RegistrationResult.failed(f"estimation failed: {len(corr)} correspondences, too few consistent",
-                                               self.name, self.device, timer.seconds, len(src), len(tgt))
-            result.warnings = warnings
-            return result
+            return self._failure(f"estimation failed: {len(corr)} correspondences, too few consistent", timer,
+                                 warnings, len(src), len(tgt))
         if estimate is None:
             warnings.append("learned estimate failed; refined from the initial guess")
             T_learned = np.asarray(initial_guess, dtype=float)
@@ -174,12 +177,19 @@ class FlatRegistrar:
         refinement = None
         if self.refine_method != "none":
             with timer.stage("refinement"):
-                refinement = refine(src, tgt, T_learned, self.refine_method, self.cfg["refinement"])
-            T_final = refinement.T_after
-            if refinement.kept_initial:
-                warnings.append(f"{self.refine_method} refinement not kept: it fits the clouds less closely "
-                                f"({refinement.close_fit_after:.3f} of the source within a voxel, against "
-                                f"{refinement.close_fit_before:.3f} for the learned estimate)")
+                try:
+                    refinement = refine(src, tgt, T_learned, self.refine_method, self.cfg["refinement"])
+                except ValueError as error:   # a failed ICP must not cost the learned estimate
+                    warnings.append(f"refinement failed, the learned estimate is kept: {error}")
+            if refinement is not None:
+                T_final = refinement.T_after
+                if refinement.kept_initial:
+                    warnings.append(f"{self.refine_method} refinement not kept: it fits the clouds less closely "
+                                    f"({refinement.close_fit_after:.3f} of the source within a voxel, against "
+                                    f"{refinement.close_fit_before:.3f} for the learned estimate)")
+        if estimate is None and refinement is None:
+            return self._failure(f"estimation failed ({len(corr)} correspondences, too few consistent) and so did "
+                                 "the refinement from the initial guess", timer, warnings, len(src), len(tgt))
         inliers = int(inlier_mask.sum())
         confidence = float(inliers / max(len(corr), 1)) * min(1.0, inliers / 50.0)
         result = RegistrationResult(

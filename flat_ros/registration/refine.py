@@ -138,7 +138,8 @@ def refine(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, method: s
     ``cfg`` is the preset's ``refinement`` section (keys ``max_correspondence_distance``, ``voxel_size``,
     ``max_iterations``, ``open3d_variant``, ``kiss_max_points_per_voxel``, ``kiss_convergence_criterion``,
     ``verify``).
-    Raises ValueError for an unknown method, a non-rigid T_init or clouds with too few finite points. A T_init
+    Raises ValueError for an unknown method, a non-rigid T_init, clouds with too few finite points, or an ICP that
+    diverged (a non-rigid result, or one that leaves no source point within a voxel of the target). A T_init
     that is rigid to RIGID_TOLERANCE has its rotation re-orthonormalised before ICP starts (``T_before`` records
     it as given).
     """
@@ -166,6 +167,8 @@ def refine(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, method: s
         raise ValueError(f"{method} refinement returned a non-rigid transform")
     close_fit_before, close_fit_after = overlap_ratios(np.asarray(source_down.points), np.asarray(target_down.points),
                                                        [T_start, T_icp], voxel_size)
+    if close_fit_after == 0.0:   # open3d's ICP without correspondences can wander off by 1e9 m
+        raise ValueError(f"{method} refinement diverged: no source point within {voxel_size} m of the target")
     kept_initial = verify and close_fit_after < close_fit_before
     T_after = T_start if kept_initial else T_icp
     evaluation = o3reg.evaluate_registration(source_down, target_down, max_distance, T_after)
