@@ -224,6 +224,24 @@ def test_refinement_records_learned_and_refined_transform_and_covariance(sim_pai
     assert "refinement" in result.timings
 
 
+def test_a_failed_refinement_keeps_the_learned_estimate(sim_pair):
+    # 5 m refinement voxels leave ICP too few points: the refinement fails, the learned estimate is published
+    # and the failure is a warning. From an initial guess, with the learned estimate failing too (one coarse pair
+    # leaves the untrained network 2 correspondences, fewer than a transform needs), nothing is left: a failure.
+    coarse = {"refinement": {"voxel_size": 5.0}}
+    result = small_registrar(refine="open3d", overrides=coarse).register(sim_pair.source, sim_pair.target)
+    assert_valid(result)
+    assert result.success and result.refinement is None
+    np.testing.assert_array_equal(result.T_target_source, result.T_learned)
+    assert any(w.startswith("refinement failed, the learned estimate is kept") for w in result.warnings)
+    assert "refinement" in result.timings
+    one_pair = {"max_correspondences": 1, "min_correspondences": 1}
+    hopeless = small_registrar(refine="open3d", overrides={**coarse, "coarse_matching": one_pair})
+    guessed = hopeless.register(sim_pair.source, sim_pair.target, initial_guess=sim_pair.T_target_source)
+    assert_valid(guessed)
+    assert not guessed.success and "and so did the refinement from the initial guess" in guessed.reason
+
+
 def _rss_bytes() -> int:
     """Current resident set size (Linux /proc), 0 elsewhere."""
     status = Path("/proc/self/status")
