@@ -4,8 +4,9 @@ For every pair of ``../shared/data/real/pairs.json`` (the 9 indoor 3DMatch pairs
 pairs under the outdoor preset), in one process and alternating pair by pair:
 
 * ``FlatRegistrar`` (``register``): its per-stage timings (preprocessing, encoder, transformer, decoder, matching,
-  estimation), total wall and process-CPU seconds, and the process's peak resident memory during the registration
-  (Linux ``VmHWM`` after a reset through ``/proc/self/clear_refs``; it includes the process baseline, printed too);
+  estimation, the preset's ICP refinement), total wall and process-CPU seconds, and the process's peak resident
+  memory during the registration (Linux ``VmHWM`` after a reset through ``/proc/self/clear_refs``; it includes the
+  process baseline, printed too);
 * ``FpfhRansacRegistrar`` at 5 cm (indoor) / 0.5 m (outdoor) on the same pair: features, RANSAC, totals, memory;
   the ratio FLAT / FPFH of the total times (target <= 1.0 on the indoor pairs);
 * the transformer alone on the pair's own superpoints and encoder features: ``FullGeometricTransformer.forward``
@@ -51,7 +52,7 @@ from flat_ros.registration.flat_registrar import FlatRegistrar  # noqa: E402
 from flat_ros.registration.result import RegistrationResult  # noqa: E402
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
-FLAT_STAGES = ("preprocessing", "encoder", "transformer", "decoder", "matching", "estimation")
+FLAT_STAGES = ("preprocessing", "encoder", "transformer", "decoder", "matching", "estimation", "refinement")
 #: The line prefix of a child's machine-readable summary (read by the parent for the final table).
 SUMMARY = "SUMMARY "
 
