@@ -239,7 +239,8 @@ class RegistrationNode(Node):
     def _log_start(self) -> None:
         log = self.get_logger()
         log.info(f"mode={self.engine.mode} method={self._registrar.name} device={self._registrar.device} "
-                 f"refinement={self._values['refinement']} queue_size={self._values['queue_size']} "
+                 f"refinement={getattr(self._registrar, 'refine_method', 'none')} "
+                 f"queue_size={self._values['queue_size']} "
                  f"sync_tolerance={self._values['sync_tolerance']}s use_sim_time="
                  f"{self.get_parameter('use_sim_time').value}")
         if getattr(self._registrar, "trained", True) is False:
