@@ -32,10 +32,10 @@ class Correspondences:
 class RefinementInfo:
     """What an ICP refinement did to the learned estimate.
 
-    ``T_after`` is the transform the stage hands on: ICP's, or ``T_before`` when verification found that ICP's fit
-    the clouds less closely (``kept_initial``). ``fitness``, ``rmse``, the changes and the covariance describe
-    ``T_after``; ``close_fit_before`` / ``close_fit_after`` are the fractions of source points within one voxel of
-    a target point under the start and under ICP's own result.
+    ``T_after`` is the transform the stage hands on: ICP's, or ``T_before`` (orthonormalised) when verification
+    found that ICP's transform fits the clouds less closely (``kept_initial``). ``fitness``, ``rmse``, the changes
+    and the covariance describe ``T_after``; ``close_fit_before`` / ``close_fit_after`` are the fractions of source
+    points within one voxel of a target point under the start and under ICP's own result.
     """
 
     method: str
