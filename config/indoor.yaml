@@ -68,7 +68,7 @@ estimation:
   ransac_distance: 0.05
   ransac_top_k: 0                  # RANSAC on the k best-scored correspondences (0: all; the paper samples 5000..250)
 refinement:
-  method: open3d                   # none | kiss_icp | open3d (the default of every tool and the node)
+  method: open3d                   # none | kiss_icp | open3d (the default of the tools and the node; the demo: kiss_icp)
   verify: true                     # keep ICP's transform only if it fits at least as closely as its start
   open3d_variant: point_to_plane   # point_to_plane | gicp (method open3d)
   max_iterations: 50               # ICP iterations (both back ends)
