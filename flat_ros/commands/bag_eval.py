@@ -11,6 +11,7 @@ from typing import Any
 
 from flat_ros.bags.ground_truth import GroundTruthSpec, parse_extrinsic
 from flat_ros.bags.pair_policies import POLICIES
+from flat_ros.cli_options import add_refine_argument
 from flat_ros.evaluation.bag_eval import EvalInputs, evaluate_bag, load_inputs, make_pairs, protocol_for_preset
 from flat_ros.evaluation.metrics import BenchmarkProtocol
 from flat_ros.registration.factory import METHODS, build_registrar
@@ -49,8 +50,7 @@ def add_registrar_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="outdoor", help="indoor | outdoor | path to a preset YAML")
     parser.add_argument("--weights", default=None, help="weights file (default: the preset's shipped weights)")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
-    parser.add_argument("--refine", default=None, choices=("none", "kiss_icp", "open3d"),
-                        help="ICP refinement of FLAT's estimate (default: the preset's refinement.method)")
+    add_refine_argument(parser)
     parser.add_argument("--voxel-size", type=float, default=None, help="fpfh_ransac voxel (m; default by preset)")
     parser.add_argument("--max-rre", type=float, default=None,
                         help="success bound on rotation error, degrees (default: the preset's protocol: "

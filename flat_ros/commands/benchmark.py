@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from flat_ros.cli_options import add_refine_argument
 from flat_ros.config import load_config
 from flat_ros.evaluation.benchmark import (RansacSettings, PairRecord, load_pairs, run_benchmark, summary_markdown,
                                            write_records)
@@ -24,8 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", default="flat", choices=METHODS)
     parser.add_argument("--weights", default=None, help="FLAT weights file (default: the preset's shipped weights)")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
-    parser.add_argument("--refine", default=None, choices=("none", "kiss_icp", "open3d"),
-                        help="ICP refinement of FLAT's estimate (default: the preset's refinement.method)")
+    add_refine_argument(parser)
     parser.add_argument("--baselines", action="store_true",
                         help="also score FPFH+RANSAC and point-to-plane ICP from identity in the same run")
     parser.add_argument("--samples", type=int, nargs="+", default=list(SAMPLE_COUNTS),

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from flat_ros.bags.ground_truth import GroundTruthSpec
+from flat_ros.cli_options import REFINEMENTS
 from flat_ros.commands.bag_eval import format_summary
 from flat_ros.commands.bag_play import format_loop_summary
 from flat_ros.config import load_config, resolve_weights
@@ -45,7 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the command's options."""
     parser.add_argument("--method", default="flat", choices=METHODS,
                         help="registration method of the node (default flat; fpfh_ransac: the classical baseline)")
-    parser.add_argument("--refine", default=None, choices=("none", "kiss_icp", "open3d"),
+    parser.add_argument("--refine", default=None, choices=REFINEMENTS,
                         help="ICP refinement of FLAT's estimate (default kiss_icp; fpfh_ransac takes none)")
     parser.add_argument("--weights", default=None, help="FLAT weights file (default: the outdoor preset's)")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")

@@ -7,6 +7,7 @@ import logging
 
 import numpy as np
 
+from flat_ros.cli_options import add_refine_argument
 from flat_ros.io.files import load_cloud
 from flat_ros.registration.factory import METHODS, build_registrar
 from flat_ros.registration.result import RegistrationResult
@@ -22,8 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="indoor", help="indoor | outdoor | path to a preset YAML")
     parser.add_argument("--weights", default=None, help="weights file (default: the preset's shipped weights)")
     parser.add_argument("--method", default="flat", choices=METHODS)
-    parser.add_argument("--refine", default=None, choices=("none", "kiss_icp", "open3d"),
-                        help="ICP refinement of FLAT's estimate (default: the preset's refinement.method)")
+    add_refine_argument(parser)
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
     parser.add_argument("--trusted", action="store_true", help="allow pickled 3DMatch .pth files (trusted only)")
     parser.add_argument("--json", action="store_true", help="print exactly one JSON object on the last line")
