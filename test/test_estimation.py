@@ -268,6 +268,22 @@ def test_refine_converges_from_a_perturbed_start(room_pair, refinement_cfg, meth
     _assert_valid_covariance(info.covariance)
 
 
+@pytest.mark.parametrize("verify", [False, True])
+def test_refine_reports_open3ds_fitness_and_rmse(room_pair, refinement_cfg, verify):
+    """The fitness and inlier RMSE come from the refinement's own KD-tree query, not open3d's evaluation: they
+    must still be what open3d reports for the same downsampled clouds and transform."""
+    source, target, T = room_pair
+    start = make_transform(axis_angle_to_matrix(np.radians(2.0) * np.array([0.0, 0.6, 0.8])),
+                           np.array([0.03, 0.02, -0.02])) @ T
+    cfg = dict(refinement_cfg, verify=verify)
+    info = refine(source, target, start, "open3d", cfg)
+    voxel, reach = cfg["voxel_size"], cfg["max_correspondence_distance"]
+    down = [o3d.geometry.PointCloud(o3d.utility.Vector3dVector(c)).voxel_down_sample(voxel) for c in (source, target)]
+    expected = o3d.pipelines.registration.evaluate_registration(*down, reach, info.T_after)
+    assert info.fitness == pytest.approx(expected.fitness, abs=1e-9) and 0.5 < info.fitness < 1.0
+    assert info.rmse == pytest.approx(expected.inlier_rmse, rel=1e-9)
+
+
 def test_refine_accepts_a_nearly_rigid_start(room_pair, refinement_cfg):
     """Ground-truth files hold rotations orthonormal to ~5e-4 only; KISS-ICP aborts the process on those unless
     the rotation is re-orthonormalised first."""

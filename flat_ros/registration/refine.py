@@ -7,9 +7,10 @@ Two back ends, chosen by name:
   kernel scale is a third of the correspondence distance, KISS-ICP's own ratio between the two.
 * ``open3d``: open3d's point-to-plane ICP, or generalized ICP when ``open3d_variant`` is ``gicp``.
 
-Both work on the clouds voxel-downsampled at ``refinement.voxel_size`` and report, at the solution, open3d's
-fitness (fraction of source points with a target point within the correspondence distance) and inlier RMSE, how
-far the refinement moved the estimate, and a 6x6 covariance.
+Both work on the clouds voxel-downsampled at ``refinement.voxel_size`` and report, at the solution, the fitness
+(fraction of source points with a target point within the correspondence distance) and inlier RMSE as open3d
+defines them, how far the refinement moved the estimate, and a 6x6 covariance. The verification, the fitness and
+the covariance read one nearest-neighbour query per transform on one KD-tree of the target.
 
 Verification (``refinement.verify``): ICP only looks for a nearby minimum of its own cost, and from a wrong start
 (or with a wide correspondence distance on a low-overlap pair) that minimum can fit the clouds worse than the start
@@ -36,7 +37,6 @@ from kiss_icp.registration import Registration
 from scipy.spatial import cKDTree
 
 from flat_ros.config import config_value
-from flat_ros.geometry.overlap import overlap_ratios
 from flat_ros.geometry.transforms import (apply_transform, invert_transform, is_rigid, rotation_error_deg,
                                           translation_error)
 from flat_ros.registration.result import COVARIANCE_CAP, COVARIANCE_FLOOR, RefinementInfo
@@ -84,11 +84,38 @@ def gauss_newton_covariance(source: np.ndarray, target: np.ndarray, target_norma
     ``source`` (N, 3) is moved by ``T`` and paired with its nearest ``target`` point within ``max_distance``;
     ``target_normals`` (M, 3) are the target's unit normals. No pairs at all gives COVARIANCE_CAP * I.
     """
-    moved = apply_transform(T, source)
-    distance, index = cKDTree(target).query(moved, k=1, distance_upper_bound=max_distance)
-    paired = np.isfinite(distance)
-    moved, normals = moved[paired], target_normals[index[paired]]
-    residual = np.einsum("ij,ij->i", normals, moved - target[index[paired]])
+    pairing = _NearestTargets(cKDTree(target), source, T, max_distance)
+    return _covariance_of_pairs(*pairing.pairs(target, target_normals, max_distance))
+
+
+class _NearestTargets:
+    """Each source point moved by T and its nearest target point within ``reach`` (one KD-tree query), from which
+    the close fit, open3d's fitness and inlier RMSE and the covariance's pairs are all read at their own radius."""
+
+    def __init__(self, tree: cKDTree, source: np.ndarray, T: np.ndarray, reach: float) -> None:
+        self.moved = apply_transform(T, source)
+        self.distance, self.index = tree.query(self.moved, k=1, distance_upper_bound=reach)
+
+    def fraction_within(self, radius: float) -> float:
+        """Fraction of source points with a target point closer than ``radius`` (at most the reach)."""
+        return float(np.mean(self.distance < radius)) if len(self.distance) else 0.0
+
+    def inlier_rmse(self, radius: float) -> float:
+        """RMS distance of the source points paired within ``radius`` (0 when none is), as open3d reports it."""
+        inliers = self.distance[self.distance < radius]
+        return float(np.sqrt(np.mean(inliers ** 2))) if inliers.size else 0.0
+
+    def pairs(self, target: np.ndarray, target_normals: np.ndarray, radius: float
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Moved source points paired within ``radius``, their target points and the target normals there."""
+        paired = self.distance < radius
+        index = self.index[paired]
+        return self.moved[paired], target[index], target_normals[index]
+
+
+def _covariance_of_pairs(moved: np.ndarray, paired_target: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """The clipped inverse Gauss-Newton information of the point-to-plane residuals of these pairs."""
+    residual = np.einsum("ij,ij->i", normals, moved - paired_target)
     jacobian = np.concatenate([normals, np.cross(moved, normals)], axis=1)
     sigma_squared = max(float(np.mean(residual ** 2)) if residual.size else 0.0, _MIN_SIGMA_SQUARED)
     information = jacobian.T @ jacobian / sigma_squared
@@ -165,18 +192,19 @@ def refine(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, method: s
     T_icp = np.asarray(align(source_down, target_down, T_start, cfg), dtype=np.float64)
     if not is_rigid(T_icp, tol=RIGID_TOLERANCE):
         raise ValueError(f"{method} refinement returned a non-rigid transform")
-    close_fit_before, close_fit_after = overlap_ratios(np.asarray(source_down.points), np.asarray(target_down.points),
-                                                       [T_start, T_icp], voxel_size)
+    source_points, target_points = np.asarray(source_down.points), np.asarray(target_down.points)
+    tree, reach = cKDTree(target_points), max(voxel_size, max_distance)
+    at_start, at_icp = (_NearestTargets(tree, source_points, T, reach) for T in (T_start, T_icp))
+    close_fit_before, close_fit_after = at_start.fraction_within(voxel_size), at_icp.fraction_within(voxel_size)
     if close_fit_after == 0.0:   # open3d's ICP without correspondences can wander off by 1e9 m
         raise ValueError(f"{method} refinement diverged: no source point within {voxel_size} m of the target")
     kept_initial = verify and close_fit_after < close_fit_before
-    T_after = T_start if kept_initial else T_icp
-    evaluation = o3reg.evaluate_registration(source_down, target_down, max_distance, T_after)
-    covariance = gauss_newton_covariance(np.asarray(source_down.points), np.asarray(target_down.points),
-                                         np.asarray(target_down.normals), T_after, max_distance)
+    T_after, at_after = (T_start, at_start) if kept_initial else (T_icp, at_icp)
+    covariance = _covariance_of_pairs(*at_after.pairs(target_points, np.asarray(target_down.normals), max_distance))
     delta = T_after @ invert_transform(T_before)
-    return RefinementInfo(method=method, T_before=T_before, T_after=T_after, fitness=float(evaluation.fitness),
-                          rmse=float(evaluation.inlier_rmse), covariance=covariance,
+    return RefinementInfo(method=method, T_before=T_before, T_after=T_after,
+                          fitness=at_after.fraction_within(max_distance), rmse=at_after.inlier_rmse(max_distance),
+                          covariance=covariance,
                           translation_change=translation_error(T_after[:3, 3], T_before[:3, 3]),
                           rotation_change_deg=rotation_error_deg(delta[:3, :3], np.eye(3)),
                           close_fit_before=close_fit_before, close_fit_after=close_fit_after,
