@@ -63,12 +63,15 @@ class FpfhRansacRegistrar:
         start = time.perf_counter()
         o3d.utility.random.seed(self.seed)
         distance = 1.5 * self.voxel_size
-        ransac = o3reg.registration_ransac_based_on_feature_matching(
-            src_pcd, tgt_pcd, src_f, tgt_f, True, distance,
-            o3reg.TransformationEstimationPointToPoint(False), 3,
-            [o3reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-             o3reg.CorrespondenceCheckerBasedOnDistance(distance)],
-            o3reg.RANSACConvergenceCriteria(self.max_iterations, self.confidence))
+        # On low-overlap pairs open3d falls back from mutual to one-way matches with a warning printed on stdout,
+        # where it would land inside the markdown of `flat-ros benchmark`; the fallback is the intended behaviour.
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            ransac = o3reg.registration_ransac_based_on_feature_matching(
+                src_pcd, tgt_pcd, src_f, tgt_f, True, distance,
+                o3reg.TransformationEstimationPointToPoint(False), 3,
+                [o3reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+                 o3reg.CorrespondenceCheckerBasedOnDistance(distance)],
+                o3reg.RANSACConvergenceCriteria(self.max_iterations, self.confidence))
         timings["estimation"] = time.perf_counter() - start
         corr = np.asarray(ransac.correspondence_set)
         T = np.asarray(ransac.transformation, dtype=float)
