@@ -9,6 +9,7 @@ import open3d as o3d
 import pytest
 
 from flat_ros.cli import main
+from flat_ros.data.simulator import simulate_pair
 from flat_ros.evaluation.benchmark import PairSpec, RansacSettings, load_pairs, score_result, summary_markdown
 from flat_ros.evaluation.metrics import registration_rmse, rre_deg, rte
 from flat_ros.geometry.overlap import overlap_ratio, overlap_ratios
@@ -143,6 +144,22 @@ def test_load_pairs_reports_bad_entries(tmp_path):
     (tmp_path / "pairs.json").write_text(json.dumps([entry]))
     with pytest.raises(ValueError, match="rigid"):
         load_pairs(tmp_path)
+
+
+def test_benchmark_markdown_is_not_interleaved_with_open3d_warnings(tmp_path, capfd):
+    """On this 13 %-overlap simulator pair FPFH's mutual filter keeps 50 matches and open3d prints a fallback
+    warning from C++ on stdout (not through Python's sys.stdout), where it used to land inside the markdown."""
+    pair = simulate_pair("indoor", 600022, (0.1, 0.9))
+    (tmp_path / "clouds").mkdir()
+    np.save(tmp_path / "clouds" / "source.npy", pair.source.astype(np.float32))
+    np.save(tmp_path / "clouds" / "target.npy", pair.target.astype(np.float32))
+    (tmp_path / "pairs.json").write_text(json.dumps([{
+        "id": "low_overlap", "category": "indoor-synthetic", "source": "clouds/source.npy",
+        "target": "clouds/target.npy", "T_target_source": np.asarray(pair.T_target_source).tolist()}]))
+    assert main(["benchmark", str(tmp_path), "--method", "fpfh_ransac"]) == 0
+    printed = capfd.readouterr().out
+    assert printed.startswith("## flat-ros benchmark") and "| fpfh_ransac | 1 |" in printed
+    assert "Open3D" not in printed
 
 
 def test_benchmark_on_real_pairs_with_fpfh(real_pairs_dir, tmp_path, capsys):
