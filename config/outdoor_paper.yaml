@@ -69,6 +69,8 @@ estimation:
 refinement:
   method: open3d                   # none | kiss_icp | open3d (the default of the tools and the node; the demo: kiss_icp)
   verify: true                     # keep ICP's transform only if it fits at least as closely as its start
+  verify_support_radius: 0.9       # support: learned matches mapped within this distance (3 x ransac_distance)
+  verify_min_support: 0.0          # support check off: on the outdoor selection set it blocked the one pair ICP saved
   open3d_variant: point_to_plane   # point_to_plane | gicp (method open3d)
   max_iterations: 50               # ICP iterations (both back ends)
   kiss_max_points_per_voxel: 20    # KISS-ICP voxel hash map capacity

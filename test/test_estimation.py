@@ -333,6 +333,38 @@ def test_verification_keeps_the_start_when_icp_drifts_to_a_looser_fit(room_pair,
     assert translation_error(converged.T_after[:3, 3], T[:3, 3]) < 0.02
 
 
+def _matches_supporting(source: np.ndarray, T: np.ndarray, count: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """Correspondences that agree exactly with T: every 30th source point and its image under T."""
+    points = source[::30][:count]
+    return points, apply_transform(T, points)
+
+
+def test_verification_keeps_the_start_when_icp_leaves_the_learned_matches(room_pair, refinement_cfg):
+    # Started 0.3 m off along x with a 0.5 m correspondence distance, ICP finds the truth, which fits the room
+    # better; but the matches given all support the start, and ICP's transform maps none of them within the
+    # support radius, so verification with a support share hands the start on, and without one lets ICP through.
+    source, target, T = room_pair
+    start = make_transform(np.eye(3), np.array([0.3, 0.0, 0.0])) @ T
+    matches = _matches_supporting(source, start)
+    cfg = dict(refinement_cfg, max_correspondence_distance=0.5, verify=True, verify_support_radius=0.15)
+    moved = refine(source, target, start, "open3d", dict(cfg, verify_min_support=0.0), matches)
+    assert not moved.kept_initial and moved.rejection == ""
+    assert translation_error(moved.T_after[:3, 3], T[:3, 3]) < 0.02
+    assert moved.close_fit_after > moved.close_fit_before
+    assert (moved.support_before, moved.support_after) == (len(matches[0]), 0)
+    kept = refine(source, target, start, "open3d", dict(cfg, verify_min_support=0.25), matches)
+    assert kept.kept_initial and "learned matches" in kept.rejection
+    np.testing.assert_allclose(kept.T_after, start, atol=1e-9)
+    # matches that agree with the truth keep their support as ICP converges from a small perturbation
+    near = make_transform(axis_angle_to_matrix(np.radians(2.0) * np.array([0.0, 0.6, 0.8])),
+                          np.array([0.03, -0.02, 0.0])) @ T
+    converged = refine(source, target, near, "open3d", dict(cfg, max_correspondence_distance=0.1,
+                                                            verify_min_support=0.25), _matches_supporting(source, T))
+    assert not converged.kept_initial and converged.support_after >= converged.support_before > 0
+    with pytest.raises(ValueError, match="verify_min_support"):
+        refine(source, target, near, "open3d", dict(cfg, verify_min_support=1.5))
+
+
 @pytest.mark.parametrize("method", ["kiss_icp", "open3d"])
 def test_plane_covariance_is_large_along_unobservable_directions(refinement_cfg, method):
     rng = np.random.default_rng(6)

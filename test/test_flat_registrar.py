@@ -201,12 +201,19 @@ def test_cuda_without_a_gpu_is_a_clear_error():
 def test_refinement_records_learned_and_refined_transform_and_covariance(sim_pair, method):
     # The ground truth is only the fallback start of ICP (used if the untrained estimate fails); the network never
     # sees it.
-    result = small_registrar(refine=method).register(sim_pair.source, sim_pair.target,
-                                                     initial_guess=sim_pair.T_target_source)
+    registrar = small_registrar(refine=method)
+    result = registrar.register(sim_pair.source, sim_pair.target, initial_guess=sim_pair.T_target_source)
     assert_valid(result)
     assert result.success, result.reason
     refinement = result.refinement
     assert refinement is not None and refinement.method == method
+    # verification counts the learned matches that support the start (none are handed on after a failed estimate)
+    if "learned estimate failed; refined from the initial guess" in result.warnings:
+        assert refinement.support_before is None and refinement.support_after is None
+    else:
+        corr, radius = result.correspondences, registrar.cfg["refinement"]["verify_support_radius"]
+        moved = corr.source @ result.T_learned[:3, :3].T + result.T_learned[:3, 3]
+        assert refinement.support_before == int((np.linalg.norm(moved - corr.target, axis=1) < radius).sum())
     assert is_rigid(result.T_learned)
     np.testing.assert_array_equal(refinement.T_before, result.T_learned)
     np.testing.assert_array_equal(refinement.T_after, result.T_target_source)

@@ -16,7 +16,7 @@ from flat_ros.geometry.pyramid import Pyramid, build_pyramid
 from flat_ros.model.checkpoint import load_weights
 from flat_ros.model.flat import FLAT
 from flat_ros.registration.estimation import estimate_transform
-from flat_ros.registration.refine import refine
+from flat_ros.registration.refine import refine, verification_settings
 from flat_ros.registration.result import Correspondences, RegistrationResult
 from flat_ros.registration.validation import InvalidCloudError, clean_cloud, degeneracy
 from flat_ros.utils.concurrency import PairRunner, intra_op_threads, usable_cores
@@ -75,7 +75,7 @@ class FlatRegistrar:
             raise ValueError(f"unknown refinement '{refine}'; choose one of {', '.join(REFINE_METHODS)}")
         self.refine_method = refine
         if refine != "none":   # a preset from before verification existed fails here, not on the first pair
-            config_value(self.cfg["refinement"], "refinement", "verify")
+            verification_settings(self.cfg["refinement"])
         self.seed = seed
         self.torch_device = select_device(device)
         self.device = str(self.torch_device)
@@ -178,15 +178,15 @@ class FlatRegistrar:
         if self.refine_method != "none":
             with timer.stage("refinement"):
                 try:
-                    refinement = refine(src, tgt, T_learned, self.refine_method, self.cfg["refinement"])
+                    matches = None if estimate is None else (corr.source, corr.target)
+                    refinement = refine(src, tgt, T_learned, self.refine_method, self.cfg["refinement"], matches)
                 except ValueError as error:   # a failed ICP must not cost the learned estimate
                     warnings.append(f"refinement failed, the learned estimate is kept: {error}")
             if refinement is not None:
                 T_final = refinement.T_after
                 if refinement.kept_initial:
-                    warnings.append(f"{self.refine_method} refinement not kept: it fits the clouds less closely "
-                                    f"({refinement.close_fit_after:.3f} of the source within a voxel, against "
-                                    f"{refinement.close_fit_before:.3f} for the learned estimate)")
+                    warnings.append(f"{self.refine_method} refinement not kept, the learned estimate is: "
+                                    f"{refinement.rejection}")
         if estimate is None and refinement is None:
             return self._failure(f"estimation failed ({len(corr)} correspondences, too few consistent) and so did "
                                  "the refinement from the initial guess", timer, warnings, len(src), len(tgt))

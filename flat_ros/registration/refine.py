@@ -16,7 +16,13 @@ Verification (``refinement.verify``): ICP only looks for a nearby minimum of its
 (or with a wide correspondence distance on a low-overlap pair) that minimum can fit the clouds worse than the start
 did. With verification on, ICP's transform is kept only if its close fit (fraction of source points within one
 voxel of a target point: a tighter test than the correspondence distance, which a drifting ICP can still satisfy)
-is at least that of the start; otherwise the start is handed on and ``kept_initial`` says so.
+is at least that of the start; otherwise the start is handed on and ``kept_initial`` says so. A closer fit is not
+proof either: on a low-overlap pair, sliding one fragment along the floor and a wall can overlap more than the
+truth does. So when the learned matches are given and ``refinement.verify_min_support`` is above 0, ICP's transform
+must also keep that fraction of the matches' support: the number of matches whose source point it maps within
+``refinement.verify_support_radius`` of their target point, against the same count under the start. An ICP that
+slides away from what the network matched loses nearly all of it; one that corrects a near miss keeps a good share
+(indoor selection set: 35-50 % against 0-6 %; see the indoor model card).
 
 Covariance: the inverse of the Gauss-Newton information H = J^T J / sigma^2 of the point-to-plane residuals
 r = n . (R p + t - q) over the correspondences at the solution, for a small motion applied on the left of the
@@ -158,13 +164,33 @@ def _align_open3d(source: o3d.geometry.PointCloud, target: o3d.geometry.PointClo
     return np.asarray(result.transformation, dtype=np.float64)
 
 
+def verification_settings(cfg: dict[str, Any]) -> tuple[bool, float, float]:
+    """``verify``, ``verify_support_radius`` (> 0) and ``verify_min_support`` (in [0, 1]; 0 switches the support
+    check off) of a ``refinement`` section; ValueError naming a missing or bad key (the registrar checks them when
+    it is built, not on the first pair)."""
+    verify = bool(config_value(cfg, SECTION, "verify"))
+    radius = float(config_value(cfg, SECTION, "verify_support_radius"))
+    fraction = float(config_value(cfg, SECTION, "verify_min_support"))
+    if not radius > 0 or not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"refinement needs verify_support_radius > 0 and verify_min_support in [0, 1], got "
+                         f"{radius} and {fraction}")
+    return verify, radius, fraction
+
+
+def _support(matches: tuple[np.ndarray, np.ndarray], T: np.ndarray, radius: float) -> int:
+    """How many matches (source point, target point) ``T`` maps within ``radius`` of each other."""
+    source, target = (np.asarray(points, dtype=np.float64) for points in matches)
+    return int(np.count_nonzero(np.linalg.norm(apply_transform(T, source) - target, axis=1) < radius))
+
+
 def refine(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, method: str,
-           cfg: dict[str, Any]) -> RefinementInfo:
+           cfg: dict[str, Any], matches: tuple[np.ndarray, np.ndarray] | None = None) -> RefinementInfo:
     """Refine T_target_source from ``T_init`` with ICP ``method`` ('kiss_icp' or 'open3d').
 
     ``cfg`` is the preset's ``refinement`` section (keys ``max_correspondence_distance``, ``voxel_size``,
     ``max_iterations``, ``open3d_variant``, ``kiss_max_points_per_voxel``, ``kiss_convergence_criterion``,
-    ``verify``).
+    ``verify``, ``verify_support_radius``, ``verify_min_support``). ``matches`` (source points, target points,
+    each (n, 3)) are the correspondences ``T_init`` was estimated from, for the support check of verification.
     Raises ValueError for an unknown method, a non-rigid T_init, clouds with too few finite points, or an ICP that
     diverged (a non-rigid result, or one that leaves no source point within a voxel of the target). A T_init
     that is rigid to RIGID_TOLERANCE has its rotation re-orthonormalised before ICP starts (``T_before`` records
@@ -186,7 +212,7 @@ def refine(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, method: s
         if len(cloud.points) < MIN_POINTS:
             raise ValueError(f"{name} cloud has {len(cloud.points)} points after {voxel_size} m voxels, "
                              f"refinement needs at least {MIN_POINTS}")
-    verify = bool(config_value(cfg, SECTION, "verify"))
+    verify, support_radius, min_support = verification_settings(cfg)
     align = _align_kiss_icp if method == "kiss_icp" else _align_open3d
     T_start = _orthonormalised(T_before)
     T_icp = np.asarray(align(source_down, target_down, T_start, cfg), dtype=np.float64)
@@ -198,7 +224,17 @@ def refine(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, method: s
     close_fit_before, close_fit_after = at_start.fraction_within(voxel_size), at_icp.fraction_within(voxel_size)
     if close_fit_after == 0.0:   # open3d's ICP without correspondences can wander off by 1e9 m
         raise ValueError(f"{method} refinement diverged: no source point within {voxel_size} m of the target")
-    kept_initial = verify and close_fit_after < close_fit_before
+    support_before = support_after = None
+    if matches is not None:
+        support_before, support_after = (_support(matches, T, support_radius) for T in (T_start, T_icp))
+    rejection = ""
+    if verify and close_fit_after < close_fit_before:
+        rejection = (f"it fits the clouds less closely ({close_fit_after:.3f} of the source within a voxel, against "
+                     f"{close_fit_before:.3f} for the start)")
+    elif verify and support_before is not None and support_after < min_support * support_before:
+        rejection = (f"it leaves the learned matches ({support_after} within {support_radius} m, against "
+                     f"{support_before} for the start; at least {min_support:.0%} must stay)")
+    kept_initial = bool(rejection)
     T_after, at_after = (T_start, at_start) if kept_initial else (T_icp, at_icp)
     covariance = _covariance_of_pairs(*at_after.pairs(target_points, np.asarray(target_down.normals), max_distance))
     delta = T_after @ invert_transform(T_before)
@@ -208,4 +244,5 @@ def refine(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, method: s
                           translation_change=translation_error(T_after[:3, 3], T_before[:3, 3]),
                           rotation_change_deg=rotation_error_deg(delta[:3, :3], np.eye(3)),
                           close_fit_before=close_fit_before, close_fit_after=close_fit_after,
-                          kept_initial=kept_initial)
+                          kept_initial=kept_initial, rejection=rejection, support_before=support_before,
+                          support_after=support_after)

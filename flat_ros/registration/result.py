@@ -33,9 +33,11 @@ class RefinementInfo:
     """What an ICP refinement did to the learned estimate.
 
     ``T_after`` is the transform the stage hands on: ICP's, or ``T_before`` (orthonormalised) when verification
-    found that ICP's transform fits the clouds less closely (``kept_initial``). ``fitness``, ``rmse``, the changes
-    and the covariance describe ``T_after``; ``close_fit_before`` / ``close_fit_after`` are the fractions of source
-    points within one voxel of a target point under the start and under ICP's own result.
+    found that ICP's transform fits the clouds less closely or leaves the learned matches (``kept_initial``, and
+    ``rejection`` says why; empty when ICP's transform is kept). ``fitness``, ``rmse``, the changes and the
+    covariance describe ``T_after``; ``close_fit_before`` / ``close_fit_after`` are the fractions of source points
+    within one voxel of a target point under the start and under ICP's own result, ``support_before`` /
+    ``support_after`` the learned matches within the support radius under each (None without matches).
     """
 
     method: str
@@ -49,6 +51,9 @@ class RefinementInfo:
     close_fit_before: float
     close_fit_after: float
     kept_initial: bool
+    rejection: str = ""
+    support_before: int | None = None
+    support_after: int | None = None
 
 
 @dataclass
@@ -134,7 +139,9 @@ class RegistrationResult:
             out["refinement"] = {"method": r.method, "fitness": r.fitness, "rmse": r.rmse,
                                  "translation_change": r.translation_change,
                                  "rotation_change_deg": r.rotation_change_deg, "close_fit_before": r.close_fit_before,
-                                 "close_fit_after": r.close_fit_after, "kept_initial": r.kept_initial}
+                                 "close_fit_after": r.close_fit_after, "kept_initial": r.kept_initial,
+                                 "rejection": r.rejection, "support_before": r.support_before,
+                                 "support_after": r.support_after}
         return out
 
 
