@@ -22,7 +22,7 @@ truth does. So when the learned matches are given and ``refinement.verify_min_su
 must also keep that fraction of the matches' support: the number of matches whose source point it maps within
 ``refinement.verify_support_radius`` of their target point, against the same count under the start. An ICP that
 slides away from what the network matched loses nearly all of it; one that corrects a near miss keeps a good share
-(indoor selection set: 35-50 % against 0-6 %; see the indoor model card).
+(on the indoor selection set 3 of 4 corrections kept 35-50 %, 4 of 5 slides 0-7 %; see the indoor model card).
 
 Covariance: the inverse of the Gauss-Newton information H = J^T J / sigma^2 of the point-to-plane residuals
 r = n . (R p + t - q) over the correspondences at the solution, for a small motion applied on the left of the
