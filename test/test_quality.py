@@ -69,7 +69,7 @@ def test_icp_checks_apply_to_refined_results_only() -> None:
     T = motion(0.1, 0.5, 0)
     refined = RefinementInfo("open3d", T, T, fitness=0.4, rmse=0.01, covariance=np.eye(6) * 1e-4,
                              translation_change=0.8, rotation_change_deg=12.0, close_fit_before=0.3,
-                             close_fit_after=0.4, kept_initial=False)
+                             close_fit_after=0.4)
     limits = QualityThresholds(min_fitness=0.5, max_icp_translation=0.5, max_icp_rotation_deg=5.0)
     report = assess(correspondences_result(source, T, np.ones(50, bool), refined), limits)
     assert report.failed_checks == ("min_fitness", "max_icp_translation", "max_icp_rotation")

@@ -234,8 +234,7 @@ def refine(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, method: s
     elif verify and support_before is not None and support_after < min_support * support_before:
         rejection = (f"it leaves the learned matches ({support_after} within {support_radius} m, against "
                      f"{support_before} for the start; at least {min_support:.0%} must stay)")
-    kept_initial = bool(rejection)
-    T_after, at_after = (T_start, at_start) if kept_initial else (T_icp, at_icp)
+    T_after, at_after = (T_start, at_start) if rejection else (T_icp, at_icp)
     covariance = _covariance_of_pairs(*at_after.pairs(target_points, np.asarray(target_down.normals), max_distance))
     delta = T_after @ invert_transform(T_before)
     return RefinementInfo(method=method, T_before=T_before, T_after=T_after,
@@ -244,5 +243,4 @@ def refine(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, method: s
                           translation_change=translation_error(T_after[:3, 3], T_before[:3, 3]),
                           rotation_change_deg=rotation_error_deg(delta[:3, :3], np.eye(3)),
                           close_fit_before=close_fit_before, close_fit_after=close_fit_after,
-                          kept_initial=kept_initial, rejection=rejection, support_before=support_before,
-                          support_after=support_after)
+                          rejection=rejection, support_before=support_before, support_after=support_after)

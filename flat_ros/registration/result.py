@@ -50,10 +50,14 @@ class RefinementInfo:
     rotation_change_deg: float
     close_fit_before: float
     close_fit_after: float
-    kept_initial: bool
     rejection: str = ""
     support_before: int | None = None
     support_after: int | None = None
+
+    @property
+    def kept_initial(self) -> bool:
+        """True when verification handed the start on instead of ICP's transform."""
+        return bool(self.rejection)
 
 
 @dataclass
