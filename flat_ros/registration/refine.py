@@ -177,9 +177,8 @@ def verification_settings(cfg: dict[str, Any]) -> tuple[bool, float, float]:
     return verify, radius, fraction
 
 
-def _support(matches: tuple[np.ndarray, np.ndarray], T: np.ndarray, radius: float) -> int:
-    """How many matches (source point, target point) ``T`` maps within ``radius`` of each other."""
-    source, target = (np.asarray(points, dtype=np.float64) for points in matches)
+def _support(source: np.ndarray, target: np.ndarray, T: np.ndarray, radius: float) -> int:
+    """How many matches (source[i], target[i]) ``T`` maps within ``radius`` of each other."""
     return int(np.count_nonzero(np.linalg.norm(apply_transform(T, source) - target, axis=1) < radius))
 
 
@@ -226,7 +225,9 @@ def refine(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, method: s
         raise ValueError(f"{method} refinement diverged: no source point within {voxel_size} m of the target")
     support_before = support_after = None
     if matches is not None:
-        support_before, support_after = (_support(matches, T, support_radius) for T in (T_start, T_icp))
+        match_source, match_target = (np.asarray(points, dtype=np.float64) for points in matches)
+        support_before, support_after = (_support(match_source, match_target, T, support_radius)
+                                         for T in (T_start, T_icp))
     rejection = ""
     if verify and close_fit_after < close_fit_before:
         rejection = (f"it fits the clouds less closely ({close_fit_after:.3f} of the source within a voxel, against "
