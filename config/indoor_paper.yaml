@@ -84,3 +84,5 @@ loss:
   negative_margin: 1.4             # Delta_n
   log_scale: 24.0                  # initial circle-loss scale omega (learned, >= 1)
   overlap_weight: 1.0              # weight of the overlap-score BCE (our addition; the paper is silent)
+heading_search:                    # off: RGB-D fragments share no up axis to turn about (see outdoor.yaml)
+  below_confidence: 0.0

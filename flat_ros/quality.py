@@ -65,6 +65,7 @@ class QualityReport:
     icp_translation: float
     icp_rotation_deg: float
     degeneracy: str
+    source_heading_deg: float = 0.0   # the heading search's turn of the source (0: the estimate at its own heading)
 
     def as_dict(self) -> dict[str, object]:
         """Plain values, for diagnostics and JSON."""
@@ -118,7 +119,8 @@ def assess(result: RegistrationResult, thresholds: QualityThresholds) -> Quality
     return QualityReport(accepted=not failures, reason="; ".join(msg for _, msg in failures) or "accepted",
                          failed_checks=tuple(name for name, _ in failures), inliers=result.inliers,
                          inlier_ratio=float(result.inlier_ratio), rmse=rmse, confidence=float(result.confidence),
-                         fitness=fitness, icp_translation=icp_t, icp_rotation_deg=icp_r, degeneracy=degenerate)
+                         fitness=fitness, icp_translation=icp_t, icp_rotation_deg=icp_r, degeneracy=degenerate,
+                         source_heading_deg=float(result.source_heading_deg))
 
 
 @dataclass

@@ -1,9 +1,11 @@
 """FLAT behind the common Registrar interface: validation, preprocessing, the network, robust estimation and
-optional ICP refinement, with per-stage timings and a result that is never NaN.
+optional ICP refinement (and, on doubtful outdoor pairs, a heading search), with per-stage timings and a result
+that is never NaN.
 """
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -16,8 +18,9 @@ from flat_ros.geometry.pyramid import Pyramid, build_pyramid
 from flat_ros.model.checkpoint import load_weights
 from flat_ros.model.flat import FLAT
 from flat_ros.registration.estimation import estimate_transform
+from flat_ros.registration.heading_search import FitScorer, HeadingSearch, rotated_pyramid, yaw_rotation
 from flat_ros.registration.refine import refine, verification_settings
-from flat_ros.registration.result import Correspondences, RegistrationResult
+from flat_ros.registration.result import Correspondences, RefinementInfo, RegistrationResult
 from flat_ros.registration.validation import InvalidCloudError, clean_cloud, degeneracy
 from flat_ros.utils.concurrency import PairRunner, intra_op_threads, usable_cores
 from flat_ros.utils.timing import StageTimer
@@ -57,6 +60,28 @@ def _check_superpoints(pyramid: Pyramid, name: str) -> None:
                                 "with a coarser voxel (outdoor for LiDAR scans)")
 
 
+@dataclass
+class _Estimate:
+    """One heading's outcome inside ``register``: a failure reason, or the matches, the learned and final
+    transforms, the refinement and the confidence (warnings collected on the way)."""
+
+    heading_deg: float
+    warnings: list[str]
+    failure: str
+    corr: Correspondences = field(default_factory=Correspondences.empty)
+    inlier_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    inlier_rmse: float = float("inf")
+    T_learned: np.ndarray = field(default_factory=lambda: np.eye(4))
+    T_final: np.ndarray = field(default_factory=lambda: np.eye(4))
+    refinement: RefinementInfo | None = None
+    confidence: float = 0.0
+
+    @classmethod
+    def failed(cls, reason: str, heading_deg: float, warnings: list[str] | None = None) -> "_Estimate":
+        """A heading whose estimation (and refinement from the initial guess) failed."""
+        return cls(heading_deg, list(warnings or []), reason)
+
+
 class FlatRegistrar:
     """Register clouds with FLAT. Build from a preset name (``indoor``, ``outdoor``) or a YAML path."""
 
@@ -76,6 +101,7 @@ class FlatRegistrar:
         self.refine_method = refine
         if refine != "none":   # a preset from before verification existed fails here, not on the first pair
             verification_settings(self.cfg["refinement"])
+        self.heading_search = HeadingSearch.from_config(self.cfg)
         self.seed = seed
         self.torch_device = select_device(device)
         self.device = str(self.torch_device)
@@ -137,35 +163,30 @@ class FlatRegistrar:
         result.warnings = warnings
         return result
 
-    def register(self, source: np.ndarray, target: np.ndarray,
-                 initial_guess: np.ndarray | None = None) -> RegistrationResult:
-        """Estimate T_target_source.
-
-        FLAT is global and ignores ``initial_guess`` unless the learned estimate fails and a refinement is
-        configured: ICP then starts from the guess (and the result says so in ``warnings``).
-        """
-        timer = StageTimer(self.torch_device)
-        warnings = [] if self.trained else [UNTRAINED_WARNING]
-        source_warnings: list[str] = []
-        target_warnings: list[str] = []
-        try:
-            with timer.stage("preprocessing"):
-                (src, pyr_src), (tgt, pyr_tgt) = self.runner.both(
-                    self.cloud_pyramid, (source, "source", source_warnings), (target, "target", target_warnings))
-        except InvalidCloudError as error:
-            return self._failure(str(error), timer, warnings + source_warnings + target_warnings,
-                                 _num_rows(source), _num_rows(target))
-        warnings += source_warnings + target_warnings
+    def _estimate(self, src: np.ndarray, tgt: np.ndarray, pyr_src: Pyramid, pyr_tgt: Pyramid,
+                  initial_guess: np.ndarray | None, timer: StageTimer, heading_deg: float = 0.0) -> "_Estimate":
+        """The network, robust estimation and refinement for one heading of the source (``heading_deg`` about z:
+        the network sees the source turned by it; its matches are mapped back, so the estimate is T_target_source
+        of the clouds as given)."""
+        source_pyramid = pyr_src
+        rotation = None
+        if heading_deg:
+            rotation = yaw_rotation(heading_deg)
+            source_pyramid = rotated_pyramid(pyr_src, rotation)
         with torch.inference_mode(), intra_op_threads(1 if self.runner.parallel else None):
-            output = self.model(pyr_src, pyr_tgt, timer=timer, runner=self.runner)
-        corr = Correspondences(output.corr_source.double().cpu().numpy(), output.corr_target.double().cpu().numpy(),
+            output = self.model(source_pyramid, pyr_tgt, timer=timer, runner=self.runner)
+        matched_source = output.corr_source.double().cpu().numpy()
+        if rotation is not None:
+            matched_source = matched_source @ rotation   # row vectors: turned = p R^T, so p = turned R
+        corr = Correspondences(matched_source, output.corr_target.double().cpu().numpy(),
                                output.corr_scores.double().cpu().numpy())
         patch = output.corr_patch.cpu().numpy()
         with timer.stage("estimation"):
             estimate = estimate_transform(corr, patch, self.cfg["estimation"], seed=self.seed)
         if estimate is None and (initial_guess is None or self.refine_method == "none"):
-            return self._failure(f"estimation failed: {len(corr)} correspondences, too few consistent", timer,
-                                 warnings, len(src), len(tgt))
+            return _Estimate.failed(f"estimation failed: {len(corr)} correspondences, too few consistent",
+                                    heading_deg)
+        warnings: list[str] = []
         if estimate is None:
             warnings.append("learned estimate failed; refined from the initial guess")
             T_learned = np.asarray(initial_guess, dtype=float)
@@ -188,15 +209,74 @@ class FlatRegistrar:
                     warnings.append(f"{self.refine_method} refinement not kept, the learned estimate is: "
                                     f"{refinement.rejection}")
         if estimate is None and refinement is None:
-            return self._failure(f"estimation failed ({len(corr)} correspondences, too few consistent) and so did "
-                                 "the refinement from the initial guess", timer, warnings, len(src), len(tgt))
+            return _Estimate.failed(f"estimation failed ({len(corr)} correspondences, too few consistent) and so "
+                                    "did the refinement from the initial guess", heading_deg, warnings)
         inliers = int(inlier_mask.sum())
         confidence = float(inliers / max(len(corr), 1)) * min(1.0, inliers / 50.0)
+        return _Estimate(heading_deg, warnings, "", corr, inlier_mask, inlier_rmse, T_learned, T_final, refinement,
+                         confidence)
+
+    def _search_headings(self, first: "_Estimate", src: np.ndarray, tgt: np.ndarray, pyr_src: Pyramid,
+                         pyr_tgt: Pyramid, timer: StageTimer) -> "_Estimate":
+        """The first estimate, or the turned one that fits the clouds best when it beats the first by the preset's
+        ``min_fit_gain`` (any that succeeds when the first failed); see :mod:`heading_search`. A turned source is
+        not refined from the initial guess when its learned estimate fails: the first estimate already was."""
+        search = self.heading_search
+        with timer.stage("heading_search"):
+            scorer = FitScorer(pyr_src.points[0].cpu().numpy(), pyr_tgt.points[0].cpu().numpy(), search.fit_radius)
+            first_fit = None if first.failure else scorer.fit(first.T_final)
+        best, best_fit = None, -1.0
+        for angle in search.angles_deg:
+            candidate = self._estimate(src, tgt, pyr_src, pyr_tgt, None, timer, heading_deg=angle)
+            if candidate.failure:
+                continue
+            with timer.stage("heading_search"):
+                fit = scorer.fit(candidate.T_final)
+            if fit > best_fit:
+                best, best_fit = candidate, fit
+        if best is None or (first_fit is not None and best_fit <= first_fit + search.min_fit_gain):
+            return first
+        straight = "failed" if first_fit is None else (f"confidence {first.confidence:.4f}, fit {first_fit:.3f}")
+        best.warnings.insert(0, f"heading search: the source turned {best.heading_deg:g} deg about z fits "
+                                f"{best_fit:.3f} of it within {search.fit_radius:g} m; the estimate at its own "
+                                f"heading ({straight}) is replaced")
+        return best
+
+    def register(self, source: np.ndarray, target: np.ndarray,
+                 initial_guess: np.ndarray | None = None) -> RegistrationResult:
+        """Estimate T_target_source.
+
+        FLAT is global and ignores ``initial_guess`` unless the learned estimate fails and a refinement is
+        configured: ICP then starts from the guess (and the result says so in ``warnings``). With the preset's
+        heading search (outdoor), a failed or doubtful estimate is retried with the source turned about z
+        (:mod:`flat_ros.registration.heading_search`; ``source_heading_deg`` reports the turn kept).
+        """
+        timer = StageTimer(self.torch_device)
+        warnings = [] if self.trained else [UNTRAINED_WARNING]
+        source_warnings: list[str] = []
+        target_warnings: list[str] = []
+        try:
+            with timer.stage("preprocessing"):
+                (src, pyr_src), (tgt, pyr_tgt) = self.runner.both(
+                    self.cloud_pyramid, (source, "source", source_warnings), (target, "target", target_warnings))
+        except InvalidCloudError as error:
+            return self._failure(str(error), timer, warnings + source_warnings + target_warnings,
+                                 _num_rows(source), _num_rows(target))
+        warnings += source_warnings + target_warnings
+        first = self._estimate(src, tgt, pyr_src, pyr_tgt, initial_guess, timer)
+        chosen = first
+        if self.heading_search.wanted(None if first.failure else first.confidence):
+            chosen = self._search_headings(first, src, tgt, pyr_src, pyr_tgt, timer)
+        warnings += chosen.warnings
+        if chosen.failure:
+            return self._failure(chosen.failure, timer, warnings, len(src), len(tgt))
+        refinement = chosen.refinement
         result = RegistrationResult(
-            T_target_source=T_final, correspondences=corr, inlier_mask=inlier_mask, inlier_rmse=inlier_rmse,
-            timings=dict(timer.seconds), device=self.device, method=self.name, success=True,
-            confidence=confidence, T_learned=T_learned, refinement=refinement,
-            num_source_points=len(src), num_target_points=len(tgt), warnings=warnings)
+            T_target_source=chosen.T_final, correspondences=chosen.corr, inlier_mask=chosen.inlier_mask,
+            inlier_rmse=chosen.inlier_rmse, timings=dict(timer.seconds), device=self.device, method=self.name,
+            success=True, confidence=chosen.confidence, T_learned=chosen.T_learned, refinement=refinement,
+            num_source_points=len(src), num_target_points=len(tgt), warnings=warnings,
+            source_heading_deg=chosen.heading_deg)
         if refinement is not None:
             result.covariance = refinement.covariance
         return result

@@ -67,6 +67,9 @@ class RegistrationResult:
     ``T_target_source`` maps source points into the target frame (q = R p + t). ``success`` is False when the
     registrar could not produce a trustworthy estimate; ``reason`` then says why and the transform is identity
     (never NaN). ``inlier_mask`` flags the correspondences consistent with the final transform.
+    ``source_heading_deg`` is the turn about z the network saw the source at: 0 unless FLAT's heading search
+    replaced the estimate (:mod:`flat_ros.registration.heading_search`); the transform is always of the clouds as
+    given.
     """
 
     T_target_source: np.ndarray
@@ -85,6 +88,7 @@ class RegistrationResult:
     num_source_points: int = 0
     num_target_points: int = 0
     warnings: list[str] = field(default_factory=list)
+    source_heading_deg: float = 0.0
 
     @property
     def inliers(self) -> int:
@@ -135,6 +139,7 @@ class RegistrationResult:
             "num_source_points": self.num_source_points,
             "num_target_points": self.num_target_points,
             "warnings": list(self.warnings),
+            "source_heading_deg": self.source_heading_deg,
         }
         if self.T_learned is not None:
             out["T_learned"] = np.asarray(self.T_learned, dtype=float).tolist()

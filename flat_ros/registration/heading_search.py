@@ -1,0 +1,125 @@
+"""Heading search: when the learned estimate is doubtful, present the source to the network turned about its z axis
+and keep the heading whose registration fits the clouds best.
+
+Why: the outdoor network is trained as the paper trains on KITTI, with no rotation augmentation, so its KPConv
+features depend on the heading a scan is seen at. Pairs taken across a 90-degree turn, or a loop closed driving the
+other way, then get almost no right correspondences at the heading they come in, while the same pair with the source
+turned by the right multiple of 90 degrees registers. The search costs nothing on confident pairs: it runs only when
+the first estimate failed or its confidence is below ``heading_search.below_confidence`` (outdoor 0.03: on the
+selection set of 192 pairs the 3 wrong estimates read 0.003-0.006 and 38 pairs fall below 0.03; wrong estimates of
+reversed pairs reach 0.028), tries each of ``angles_deg`` and keeps the turned registration that fits best, if its
+fit beats the first one's by ``min_fit_gain``. The outdoor presets try 90, 180 and 270 degrees: 180 for loops closed
+driving the other way (the first 48 pairs of the KITTI-protocol test set with the source turned by 180 degrees: none
+registered without the search, 47 with it; see the outdoor model card).
+
+Fit: the fraction of the preprocessed source points with a preprocessed target point within ``fit_radius`` under the
+final transform. Confidence cannot choose here: a turned source's right estimate can rest on fewer consistent matches
+than the straight source's wrong one (sim-outdoor-00600002: 12 against 25); the geometry decides, at a radius
+below the voxel (outdoor 0.3 m of 0.6 m): at 1 m a straight street seen from its other end fits better flipped than
+true (sim-outdoor-00600094: 0.735 of the source against the truth's 0.643; at 0.3 m 0.243 against 0.440).
+
+The turn is about the source frame's z axis through its origin, so the search assumes a level sensor with z up
+(REP 103: LiDAR on a ground vehicle); the correspondences of a turned source are mapped back into the source frame
+before estimation, so every candidate is estimated and refined on the clouds as given.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from flat_ros.geometry.pyramid import Pyramid
+from flat_ros.geometry.transforms import apply_transform
+
+SECTION = "heading_search"
+
+
+@dataclass(frozen=True)
+class HeadingSearch:
+    """The ``heading_search`` settings of a preset; ``below_confidence`` 0 (or no section) turns the search off."""
+
+    below_confidence: float = 0.0
+    angles_deg: tuple[float, ...] = ()
+    min_fit_gain: float = 0.0
+    fit_radius: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.below_confidence <= 1.0:
+            raise ValueError(f"{SECTION}.below_confidence must be in [0, 1], got {self.below_confidence}")
+        if not all(math.isfinite(a) and 0.0 < a % 360.0 for a in self.angles_deg):
+            raise ValueError(f"{SECTION}.angles_deg must be finite angles that are not multiples of 360, got "
+                             f"{list(self.angles_deg)}")
+        if not 0.0 <= self.min_fit_gain < 1.0:
+            raise ValueError(f"{SECTION}.min_fit_gain must be in [0, 1), got {self.min_fit_gain}")
+        if not (math.isfinite(self.fit_radius) and self.fit_radius > 0.0):
+            raise ValueError(f"{SECTION}.fit_radius must be > 0 (m), got {self.fit_radius}")
+
+    @classmethod
+    def from_config(cls, cfg: dict[str, Any]) -> "HeadingSearch":
+        """The settings from a whole preset (its optional ``heading_search`` section); unknown keys are errors."""
+        section = cfg.get(SECTION) or {}
+        if not isinstance(section, dict):
+            raise ValueError(f"{SECTION} must be a mapping, got {type(section).__name__}")
+        known = {"below_confidence", "angles_deg", "min_fit_gain", "fit_radius"}
+        unknown = sorted(set(section) - known)
+        if unknown:
+            raise ValueError(f"{SECTION}: unknown keys {unknown} (known: {sorted(known)})")
+        angles = section.get("angles_deg") or ()
+        if not isinstance(angles, (list, tuple)):
+            raise ValueError(f"{SECTION}.angles_deg must be a list of degrees, got {angles!r}")
+        try:
+            return cls(below_confidence=float(section.get("below_confidence", 0.0)),
+                       angles_deg=tuple(float(a) for a in angles),
+                       min_fit_gain=float(section.get("min_fit_gain", 0.0)),
+                       fit_radius=float(section.get("fit_radius", 1.0)))
+        except (TypeError, ValueError) as error:
+            if str(error).startswith(SECTION):
+                raise
+            raise ValueError(f"{SECTION}: values must be numbers ({error})") from None
+
+    @property
+    def enabled(self) -> bool:
+        """True when a doubtful estimate triggers the search."""
+        return self.below_confidence > 0.0 and bool(self.angles_deg)
+
+    def wanted(self, confidence: float | None) -> bool:
+        """Whether an estimate of this confidence (None: the estimate failed) triggers the search."""
+        return self.enabled and (confidence is None or confidence < self.below_confidence)
+
+
+def yaw_rotation(angle_deg: float) -> np.ndarray:
+    """The 3x3 rotation by ``angle_deg`` about z."""
+    a = math.radians(angle_deg)
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rotated_pyramid(pyramid: Pyramid, rotation: np.ndarray) -> Pyramid:
+    """The pyramid of the rotated cloud: every stage's points rotated, the neighbour lists (distances do not change
+    under a rotation) shared."""
+    rotated = []
+    for points in pyramid.points:
+        R = torch.as_tensor(rotation, dtype=points.dtype, device=points.device)
+        rotated.append(points @ R.T)
+    return Pyramid(rotated, pyramid.neighbors, pyramid.subsampling, pyramid.upsampling)
+
+
+class FitScorer:
+    """Scores transforms by how much of the source they lay onto the target (one KD-tree of the target, built once
+    for all the candidates of a pair)."""
+
+    def __init__(self, source: np.ndarray, target: np.ndarray, radius: float) -> None:
+        self.source = np.asarray(source, dtype=np.float64)
+        self.tree = cKDTree(np.asarray(target, dtype=np.float64))
+        self.radius = float(radius)
+
+    def fit(self, T: np.ndarray) -> float:
+        """Fraction of source points with a target point closer than the radius under ``T``."""
+        if not len(self.source):
+            return 0.0
+        distance, _ = self.tree.query(apply_transform(T, self.source), k=1, distance_upper_bound=self.radius)
+        return float(np.mean(distance < self.radius))

@@ -1,0 +1,124 @@
+"""Heading search: its settings, the turned pyramid, the fit score, and the shipped outdoor registrar on a simulator
+pair taken across a turn (selection seed 600 002, never trained on), which it misses at the pair's own heading and
+registers with the source turned by 90 degrees."""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from flat_ros.data.simulator import simulate_pair
+from flat_ros.evaluation.metrics import protocol_for_category, registration_rmse, rre_deg, rte
+from flat_ros.geometry.pyramid import build_pyramid
+from flat_ros.quality import QualityThresholds, assess
+from flat_ros.registration.flat_registrar import FlatRegistrar
+from flat_ros.registration.heading_search import FitScorer, HeadingSearch, rotated_pyramid, yaw_rotation
+
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
+
+SEARCH_OFF = {"heading_search": {"below_confidence": 0.0}}
+
+
+def registered(pair, result) -> bool:
+    """Whether the result meets the pair's benchmark criteria (KITTI's outdoors)."""
+    T, truth = result.T_target_source, pair.T_target_source
+    return result.success and protocol_for_category(pair.category).success(
+        rre_deg(T, truth), rte(T, truth), registration_rmse(T, truth, pair.source))
+
+
+def test_settings_from_a_preset_and_off_without_a_section():
+    search = HeadingSearch.from_config({"heading_search": {"below_confidence": 0.02, "angles_deg": [90, -90],
+                                                           "min_fit_gain": 0.02, "fit_radius": 1.0}})
+    assert search.enabled and search.angles_deg == (90.0, -90.0)
+    assert search.wanted(None) and search.wanted(0.01) and not search.wanted(0.02)
+    assert not HeadingSearch.from_config({}).enabled
+    assert not HeadingSearch.from_config({"heading_search": {"below_confidence": 0.0}}).wanted(None)
+
+
+@pytest.mark.parametrize("section, message", [
+    ({"below_confidence": 1.5}, "below_confidence"),
+    ({"angles_deg": [90, 360]}, "multiples of 360"),
+    ({"angles_deg": [float("nan")]}, "finite"),
+    ({"angles_deg": 90}, "list of degrees"),
+    ({"min_fit_gain": -0.1}, "min_fit_gain"),
+    ({"fit_radius": 0}, "fit_radius"),
+    ({"fit_radius": "far"}, "must be numbers"),
+    ({"below_confidnce": 0.1}, "unknown keys"),
+])
+def test_bad_settings_are_clear_errors(section, message):
+    with pytest.raises(ValueError, match=message):
+        HeadingSearch.from_config({"heading_search": section})
+
+
+def test_registrar_refuses_bad_settings_when_built():
+    with pytest.raises(ValueError, match="heading_search.fit_radius"):
+        FlatRegistrar("outdoor", overrides={"heading_search": {"fit_radius": -1.0}})
+
+
+def test_turned_pyramid_is_the_rotated_cloud_with_the_same_neighbours():
+    rng = np.random.default_rng(3)
+    cloud = rng.uniform(-10, 10, (3000, 3)).astype(np.float32)
+    pyramid = build_pyramid(cloud, 0.6, 3, 2.5, [20, 20, 20])
+    R = yaw_rotation(90.0)
+    turned = rotated_pyramid(pyramid, R)
+    for stage in range(pyramid.num_stages):
+        np.testing.assert_allclose(turned.points[stage].numpy(), pyramid.points[stage].numpy() @ R.T, atol=1e-5)
+        assert turned.neighbors[stage] is pyramid.neighbors[stage]
+    np.testing.assert_allclose(yaw_rotation(90.0) @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-12)
+    assert math.isclose(np.linalg.det(yaw_rotation(33.0)), 1.0)
+
+
+def test_fit_counts_the_source_laid_onto_the_target():
+    rng = np.random.default_rng(4)
+    target = rng.uniform(-5, 5, (2000, 3))
+    source = target[:1000] - [0.0, 0.0, 3.0]      # the source is half the target, 3 m below it
+    scorer = FitScorer(source, target, radius=0.3)
+    up = np.eye(4)
+    up[2, 3] = 3.0
+    assert scorer.fit(up) == 1.0
+    assert scorer.fit(np.eye(4)) < 0.2
+    assert FitScorer(np.zeros((0, 3)), target, 0.3).fit(up) == 0.0
+
+
+@pytest.fixture(scope="module")
+def turn_pair():
+    """Scans 10-15 m apart across a 63-degree turn (the outdoor selection set's pair 600 002)."""
+    return simulate_pair("outdoor", 600002, (0.1, 0.95), separation_range_m=(10, 15))
+
+
+def test_a_pair_across_a_turn_is_registered_by_the_search(turn_pair):
+    straight = FlatRegistrar("outdoor", overrides=SEARCH_OFF).register(turn_pair.source, turn_pair.target)
+    searched = FlatRegistrar("outdoor").register(turn_pair.source, turn_pair.target)
+    assert not registered(turn_pair, straight)
+    assert straight.source_heading_deg == 0.0 and "heading_search" not in straight.timings
+    assert registered(turn_pair, searched), searched.warnings
+    assert searched.source_heading_deg in (90.0, 270.0)
+    assert searched.to_dict()["source_heading_deg"] == searched.source_heading_deg
+    assert any(w.startswith("heading search: the source turned") for w in searched.warnings)
+    assert searched.timings["heading_search"] > 0.0
+    assert assess(searched, QualityThresholds()).as_dict()["source_heading_deg"] == searched.source_heading_deg
+
+
+def test_a_confident_pair_is_not_searched():
+    pair = simulate_pair("outdoor", 600001, (0.1, 0.95), separation_range_m=(10, 15))
+    result = FlatRegistrar("outdoor").register(pair.source, pair.target)
+    assert registered(pair, result)
+    assert result.confidence >= 0.02
+    assert result.source_heading_deg == 0.0 and "heading_search" not in result.timings
+
+
+def test_a_loop_closed_driving_the_other_way_is_registered_at_180_degrees():
+    """The first KITTI-protocol test pair (seed 1 300 000) with its source turned by 180 degrees, as when a street is
+    revisited the other way: at that heading the network finds almost no right match."""
+    pair = simulate_pair("outdoor", 1300000, (0.1, 0.95), separation_range_m=(10, 15))
+    turn = np.eye(4)
+    turn[:3, :3] = yaw_rotation(180.0)
+    source = pair.source @ turn[:3, :3].T
+    reversed_pair = replace(pair, source=source, T_target_source=pair.T_target_source @ np.linalg.inv(turn))
+    straight = FlatRegistrar("outdoor", overrides=SEARCH_OFF).register(source, pair.target)
+    searched = FlatRegistrar("outdoor").register(source, pair.target)
+    assert not registered(reversed_pair, straight)
+    assert registered(reversed_pair, searched), searched.warnings
+    assert searched.source_heading_deg == 180.0
