@@ -77,7 +77,7 @@ class _Estimate:
     confidence: float = 0.0
 
     @classmethod
-    def failed(cls, reason: str, heading_deg: float, warnings: list[str] | None = None) -> "_Estimate":
+    def failed(cls, reason: str, heading_deg: float, warnings: list[str] | None = None) -> _Estimate:
         """A heading whose estimation (and refinement from the initial guess) failed."""
         return cls(heading_deg, list(warnings or []), reason)
 
@@ -164,7 +164,7 @@ class FlatRegistrar:
         return result
 
     def _estimate(self, src: np.ndarray, tgt: np.ndarray, pyr_src: Pyramid, pyr_tgt: Pyramid,
-                  initial_guess: np.ndarray | None, timer: StageTimer, heading_deg: float = 0.0) -> "_Estimate":
+                  initial_guess: np.ndarray | None, timer: StageTimer, heading_deg: float = 0.0) -> _Estimate:
         """The network, robust estimation and refinement for one heading of the source (``heading_deg`` about z:
         the network sees the source turned by it; its matches are mapped back, so the estimate is T_target_source
         of the clouds as given)."""
@@ -216,8 +216,8 @@ class FlatRegistrar:
         return _Estimate(heading_deg, warnings, "", corr, inlier_mask, inlier_rmse, T_learned, T_final, refinement,
                          confidence)
 
-    def _search_headings(self, first: "_Estimate", src: np.ndarray, tgt: np.ndarray, pyr_src: Pyramid,
-                         pyr_tgt: Pyramid, timer: StageTimer) -> "_Estimate":
+    def _search_headings(self, first: _Estimate, src: np.ndarray, tgt: np.ndarray, pyr_src: Pyramid,
+                         pyr_tgt: Pyramid, timer: StageTimer) -> _Estimate:
         """The first estimate, or the turned one that fits the clouds best when it beats the first by the preset's
         ``min_fit_gain`` (any that succeeds when the first failed); see :mod:`heading_search`. A turned source is
         not refined from the initial guess when its learned estimate fails: the first estimate already was."""
