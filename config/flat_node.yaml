@@ -18,6 +18,7 @@
     tau_c: -1.0
     max_correspondences: 0
     estimator: ''                 # '' | lgr | ransac
+    heading_search_below_confidence: -1.0   # -1 = the preset's (outdoor 0.03), 0 = off
     # input admission (live)
     min_points: 50
     max_input_points: 200000      # 0 = no cap

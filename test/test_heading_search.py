@@ -46,6 +46,7 @@ def test_settings_from_a_preset_and_off_without_a_section():
     ({"fit_radius": 0}, "fit_radius"),
     ({"fit_radius": "far"}, "must be numbers"),
     ({"below_confidnce": 0.1}, "unknown keys"),
+    ({"below_confidence": 0.1}, "angles_deg is empty"),
 ])
 def test_bad_settings_are_clear_errors(section, message):
     with pytest.raises(ValueError, match=message):

@@ -54,11 +54,12 @@ def test_registrar_arguments_follow_the_parameters() -> None:
                                                    "device": "auto", "refine": None}   # None: the preset's
     assert parameters.registrar_kwargs({**values, "refinement": "kiss_icp"})["refine"] == "kiss_icp"
     tuned = {**values, "voxel_size": 0.3, "tau_c": 0.2, "range_crop_min": 1.0, "range_crop_max": 50.0,
-             "estimator": "ransac"}
+             "estimator": "ransac", "heading_search_below_confidence": 0.0}
     assert parameters.registrar_kwargs(tuned)["overrides"] == {
         "preprocessing": {"voxel_size": 0.3, "range_crop": [1.0, 50.0]}, "coarse_matching": {"tau_c": 0.2},
-        "estimation": {"method": "ransac"}}
+        "estimation": {"method": "ransac"}, "heading_search": {"below_confidence": 0.0}}
     baseline = {**tuned, "method": "fpfh_ransac"}
     assert parameters.registrar_kwargs(baseline)["voxel_size"] == 0.3
     assert "overrides" not in parameters.registrar_kwargs(baseline)
-    assert set(parameters.flat_only_settings(baseline)) == {"tau_c", "range_crop_max", "estimator"}
+    ignored = {"tau_c", "range_crop_max", "estimator", "heading_search_below_confidence"}
+    assert set(parameters.flat_only_settings(baseline)) == ignored

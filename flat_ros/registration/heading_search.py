@@ -53,6 +53,9 @@ class HeadingSearch:
         if not all(math.isfinite(a) and 0.0 < a % 360.0 for a in self.angles_deg):
             raise ValueError(f"{SECTION}.angles_deg must be finite angles that are not multiples of 360, got "
                              f"{list(self.angles_deg)}")
+        if self.below_confidence > 0.0 and not self.angles_deg:
+            raise ValueError(f"{SECTION}.below_confidence is {self.below_confidence} but angles_deg is empty: give "
+                             "the turns to try (outdoor presets: [90, 180, 270]) or set below_confidence to 0")
         if not 0.0 <= self.min_fit_gain < 1.0:
             raise ValueError(f"{SECTION}.min_fit_gain must be in [0, 1), got {self.min_fit_gain}")
         if not (math.isfinite(self.fit_radius) and self.fit_radius > 0.0):
@@ -84,7 +87,7 @@ class HeadingSearch:
     @property
     def enabled(self) -> bool:
         """True when a doubtful estimate triggers the search."""
-        return self.below_confidence > 0.0 and bool(self.angles_deg)
+        return self.below_confidence > 0.0
 
     def wanted(self, confidence: float | None) -> bool:
         """Whether an estimate of this confidence (None: the estimate failed) triggers the search."""

@@ -89,6 +89,8 @@ SPECS: tuple[ParamSpec, ...] = (
     _spec("max_correspondences", 0, "matching", "Cap on coarse correspondences (flat); 0: the preset's.",
           low=0, high=100_000),
     _spec("estimator", "", "estimation", "Transform estimator (flat); empty: the preset's.", choices=ESTIMATORS),
+    _spec("heading_search_below_confidence", -1.0, "estimation", "Retry an estimate below this confidence with the "
+          "source turned about z (flat; outdoor presets 0.03); 0: off, -1: the preset's.", low=-1.0, high=1.0),
     # input admission
     _spec("min_points", 50, "input", "Clouds with fewer finite points are dropped (too_few_points).", live=True,
           low=1, high=1_000_000),
@@ -231,6 +233,8 @@ def registrar_kwargs(values: dict[str, Value]) -> dict[str, Any]:
         put("coarse_matching", "max_correspondences", int(values["max_correspondences"]))
     if values["estimator"]:
         put("estimation", "method", values["estimator"])
+    if values["heading_search_below_confidence"] >= 0:
+        put("heading_search", "below_confidence", float(values["heading_search_below_confidence"]))
     if overrides:
         kwargs["overrides"] = overrides
     return kwargs
@@ -241,7 +245,7 @@ def flat_only_settings(values: dict[str, Value]) -> list[str]:
     if values["method"] == "flat":
         return []
     unset = {"max_points": 0, "range_crop_max": 0.0, "tau_c": -1.0, "max_correspondences": 0, "estimator": "",
-             "refinement": "", "weights": ""}
+             "heading_search_below_confidence": -1.0, "refinement": "", "weights": ""}
     return [name for name, default in unset.items() if values[name] != default]
 
 
