@@ -123,3 +123,25 @@ def test_a_loop_closed_driving_the_other_way_is_registered_at_180_degrees():
     assert not registered(reversed_pair, straight)
     assert registered(reversed_pair, searched), searched.warnings
     assert searched.source_heading_deg == 180.0
+
+
+@pytest.mark.ros
+def test_the_node_publishes_a_reversed_loop_closure_with_its_turn(harness_factory):
+    """Through the live node over Fast DDS (pair mode, outdoor preset): the reversed pair above is registered and
+    ``~/quality`` says which turn the heading search kept."""
+    from flat_ros.ros.messages import matrix_from_pose
+    from node_harness import stamp, wait_for
+
+    pair = simulate_pair("outdoor", 1300000, (0.1, 0.95), separation_range_m=(10, 15))
+    turn = yaw_rotation(180.0)
+    truth = pair.T_target_source.copy()
+    truth[:3, :3] = truth[:3, :3] @ turn.T
+    harness = harness_factory(mode="pair", method="flat", preset="outdoor", voxel_size=0.0)
+    harness.send_points("target", pair.target, stamp(10.0), "map")
+    harness.send_points("source", pair.source @ turn.T, stamp(10.0), "velodyne")
+    assert wait_for(lambda: harness.messages("quality"), 120.0)
+    verdict = harness.quality(stamp(10.0))
+    assert float(verdict["source_heading_deg"]) == 180.0, verdict
+    assert wait_for(lambda: harness.messages("pose"), 10.0), verdict
+    T = matrix_from_pose(harness.messages("pose")[0].pose)
+    assert rre_deg(T, truth) < 5.0 and rte(T, truth) < 2.0
