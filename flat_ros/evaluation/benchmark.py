@@ -91,6 +91,7 @@ class PairRecord:
     fitness_gt: float
     sampled: dict[int, tuple[float, bool]] = field(default_factory=dict)   # k -> (inlier ratio, success)
     warnings: list[str] = field(default_factory=list)
+    source_heading_deg: float = 0.0   # FLAT's heading search: the turn of the source it kept (0: none)
 
     @property
     def ambiguous(self) -> bool:
@@ -105,7 +106,7 @@ class PairRecord:
                 "success": self.success, "inlier_ratio": self.inlier_ratio,
                 "num_correspondences": self.num_correspondences, "status": self.status, "reason": self.reason,
                 "protocol": self.protocol, "fitness": self.fitness, "fitness_gt": self.fitness_gt,
-                "ambiguous": self.ambiguous,
+                "ambiguous": self.ambiguous, "source_heading_deg": self.source_heading_deg,
                 "sampled": {str(k): {"inlier_ratio": ir, "success": ok} for k, (ir, ok) in self.sampled.items()}}
 
 
@@ -201,7 +202,7 @@ def score_results(pair: PairSpec, source: np.ndarray, target: np.ndarray,
             rre=errors[0], rte=errors[1], rmse=errors[2], success=bool(result.success and protocol.success(*errors)),
             inlier_ratio=ratio, num_correspondences=len(corr), status=result.status, reason=result.reason,
             protocol=protocol.name, fitness=fitness, fitness_gt=fitness_gt, sampled=sampled,
-            warnings=list(result.warnings)))
+            warnings=list(result.warnings), source_heading_deg=float(result.source_heading_deg)))
     return records
 
 
