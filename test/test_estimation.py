@@ -13,7 +13,7 @@ import torch
 from flat_ros.config import load_config
 from flat_ros.geometry.transforms import (apply_transform, axis_angle_to_matrix, make_transform, random_rotation,
                                           rotation_error_deg, translation_error)
-from flat_ros.registration.estimation import estimate_transform
+from flat_ros.registration.estimation import estimate_transform, sequential_estimates
 from flat_ros.registration.lgr import local_to_global
 from flat_ros.registration.procrustes import weighted_procrustes
 from flat_ros.registration.ransac import ransac_correspondences, samples_needed, seeded_ransac_correspondences
@@ -432,3 +432,30 @@ def test_refine_on_real_pairs_returns_to_the_same_alignment(real_pairs_dir, pair
     assert info.fitness > 0.8
     _assert_valid_covariance(info.covariance)
     assert np.diag(info.covariance).max() < 1e-3      # well-constrained scenes: nothing near the cap
+
+
+def _two_poses(rng: np.random.Generator) -> tuple[Correspondences, np.ndarray, np.ndarray]:
+    """Matches of which 120 agree with one pose, 60 with another 4 m away, and 60 agree with nothing."""
+    first = make_transform(axis_angle_to_matrix(np.array([0.0, 0.0, 0.3])), np.array([1.0, -2.0, 0.5]))
+    second = make_transform(axis_angle_to_matrix(np.array([0.0, 0.0, 0.3])), np.array([5.0, -2.0, 0.5]))
+    sources = [rng.uniform(-20, 20, (n, 3)) for n in (120, 60, 60)]
+    targets = [apply_transform(first, sources[0]), apply_transform(second, sources[1]),
+               rng.uniform(-20, 20, (60, 3))]
+    source, target = np.concatenate(sources), np.concatenate(targets)
+    return Correspondences(source, target, np.ones(len(source))), first, second
+
+
+def test_sequential_estimates_find_the_second_pose_after_the_first():
+    corr, first, second = _two_poses(np.random.default_rng(5))
+    cfg = dict(load_config("outdoor")["estimation"])
+    patch = np.arange(len(corr))
+    estimates = sequential_estimates(corr, patch, cfg, 3)
+    assert np.allclose(estimates[0][0], estimate_transform(corr, patch, cfg)[0])   # the first is the usual one
+    assert np.allclose(estimates[0][0], first, atol=1e-6) and estimates[0][1][:120].all()
+    T, inliers, rmse = estimates[1]
+    assert np.allclose(T, second, atol=1e-6)
+    assert inliers.shape == (len(corr),) and inliers[120:180].all() and not inliers[:120].any()
+    assert rmse < 1e-6
+    after_first = sequential_estimates(corr, patch, cfg, 1, exclude=[first])
+    assert np.allclose(after_first[0][0], second, atol=1e-6)
+    assert sequential_estimates(corr, patch, cfg, 0) == []

@@ -30,8 +30,9 @@ def registered(pair, result) -> bool:
 
 def test_settings_from_a_preset_and_off_without_a_section():
     search = HeadingSearch.from_config({"heading_search": {"below_confidence": 0.02, "angles_deg": [90, -90],
-                                                           "min_fit_gain": 0.02, "fit_radius": 1.0}})
-    assert search.enabled and search.angles_deg == (90.0, -90.0)
+                                                           "min_fit_gain": 0.02, "fit_radius": 1.0,
+                                                           "hypotheses": 3.0}})
+    assert search.enabled and search.angles_deg == (90.0, -90.0) and search.hypotheses == 3
     assert search.wanted(None) and search.wanted(0.01) and not search.wanted(0.02)
     assert not HeadingSearch.from_config({}).enabled
     assert not HeadingSearch.from_config({"heading_search": {"below_confidence": 0.0}}).wanted(None)
@@ -47,6 +48,8 @@ def test_settings_from_a_preset_and_off_without_a_section():
     ({"fit_radius": "far"}, "must be numbers"),
     ({"below_confidnce": 0.1}, "unknown keys"),
     ({"below_confidence": 0.1}, "angles_deg is empty"),
+    ({"hypotheses": 0}, "hypotheses must be an integer in"),
+    ({"hypotheses": 2.5}, "hypotheses must be an integer"),
 ])
 def test_bad_settings_are_clear_errors(section, message):
     with pytest.raises(ValueError, match=message):
@@ -97,7 +100,7 @@ def test_a_pair_across_a_turn_is_registered_by_the_search(turn_pair):
     assert registered(turn_pair, searched), searched.warnings
     assert searched.source_heading_deg in (90.0, 270.0)
     assert searched.to_dict()["source_heading_deg"] == searched.source_heading_deg
-    assert any(w.startswith("heading search: the source turned") for w in searched.warnings)
+    assert any(w.startswith("heading search: RANSAC hypothesis") and "source turned" in w for w in searched.warnings)
     assert searched.timings["heading_search"] > 0.0
     assert assess(searched, QualityThresholds()).as_dict()["source_heading_deg"] == searched.source_heading_deg
 
@@ -145,3 +148,16 @@ def test_the_node_publishes_a_reversed_loop_closure_with_its_turn(harness_factor
     assert wait_for(lambda: harness.messages("pose"), 10.0), verdict
     T = matrix_from_pose(harness.messages("pose")[0].pose)
     assert rre_deg(T, truth) < 5.0 and rte(T, truth) < 2.0
+
+
+def test_a_slide_along_a_street_is_corrected_by_a_further_hypothesis():
+    """Test pair 1 300 056: the best RANSAC consensus slides the scan 6.7 m along the street; the next hypothesis of
+    the same matches is the truth, and it lays more of the source onto the target."""
+    pair = simulate_pair("outdoor", 1300056, (0.1, 0.95), separation_range_m=(10, 15))
+    one_hypothesis = FlatRegistrar("outdoor", overrides={"heading_search": {"hypotheses": 1}})
+    one = one_hypothesis.register(pair.source, pair.target)
+    three = FlatRegistrar("outdoor").register(pair.source, pair.target)
+    assert not registered(pair, one)
+    assert registered(pair, three), three.warnings
+    assert three.source_heading_deg == 0.0
+    assert any("RANSAC hypothesis 2 with the source at its own heading" in w for w in three.warnings)

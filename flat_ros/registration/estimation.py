@@ -59,3 +59,43 @@ def _ransac(corr: Correspondences, cfg: dict[str, Any], seed: int, seeded: bool)
                   seed=seed)
     residual = np.linalg.norm(corr.source @ T[:3, :3].T + T[:3, 3] - corr.target, axis=1)
     return T, residual < distance
+
+
+#: A further hypothesis leaves out the matches within this many ``ransac_distance`` of the hypotheses before it.
+HYPOTHESIS_EXCLUSION = 3.0
+
+
+def sequential_estimates(corr: Correspondences, patch_index: np.ndarray, cfg: dict[str, Any], count: int,
+                         exclude: list[np.ndarray] | tuple[np.ndarray, ...] = (), seed: int = 0
+                         ) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """Up to ``count`` estimates in the format of :func:`estimate_transform`, each from the matches the ones before
+    it (and the transforms in ``exclude``) leave: a match within HYPOTHESIS_EXCLUSION x ``ransac_distance`` of a
+    hypothesis is spent. Why: on a pair whose best consensus is wrong (a slide along a street) the right pose is
+    often the next one; something else (the heading search's fit) must choose. The first estimate over all matches
+    is exactly ``estimate_transform``'s; the inlier masks and RMSEs of later ones cover all the matches too.
+    """
+    if count < 1:
+        return []
+    reach = HYPOTHESIS_EXCLUSION * float(cfg["ransac_distance"])
+    keep = np.ones(len(corr), dtype=bool)
+    for T in exclude:
+        keep &= _residuals(corr, T) >= reach
+    estimates: list[tuple[np.ndarray, np.ndarray, float]] = []
+    while len(estimates) < count and keep.sum() >= 3:
+        subset = Correspondences(corr.source[keep], corr.target[keep], np.asarray(corr.scores)[keep])
+        estimate = estimate_transform(subset, np.asarray(patch_index)[keep], cfg, seed=seed)
+        if estimate is None:
+            break
+        residual = _residuals(corr, estimate[0])
+        if not keep.all():
+            inliers = residual < float(cfg["ransac_distance"])
+            rmse = float(np.sqrt(np.mean(residual[inliers] ** 2))) if inliers.any() else float("inf")
+            estimate = (estimate[0], inliers, rmse)
+        estimates.append(estimate)
+        keep &= residual >= reach
+    return estimates
+
+
+def _residuals(corr: Correspondences, T: np.ndarray) -> np.ndarray:
+    """Distances between each source match moved by T and its target match."""
+    return np.linalg.norm(corr.source @ T[:3, :3].T + T[:3, 3] - corr.target, axis=1)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 import torch
@@ -17,7 +17,7 @@ from flat_ros.geometry.preprocess import cap_points, preprocess_cloud
 from flat_ros.geometry.pyramid import Pyramid, build_pyramid
 from flat_ros.model.checkpoint import load_weights
 from flat_ros.model.flat import FLAT
-from flat_ros.registration.estimation import estimate_transform
+from flat_ros.registration.estimation import estimate_transform, sequential_estimates
 from flat_ros.registration.heading_search import FitScorer, HeadingSearch, rotated_pyramid, yaw_rotation
 from flat_ros.registration.refine import refine, verification_settings
 from flat_ros.registration.result import Correspondences, RefinementInfo, RegistrationResult
@@ -75,6 +75,8 @@ class _Estimate:
     T_final: np.ndarray = field(default_factory=lambda: np.eye(4))
     refinement: RefinementInfo | None = None
     confidence: float = 0.0
+    patch: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    hypothesis: int = 0   # 0: the best RANSAC consensus of its heading's matches, k: the (k+1)-th (sequential)
 
     @classmethod
     def failed(cls, reason: str, heading_deg: float, warnings: list[str] | None = None) -> _Estimate:
@@ -163,11 +165,10 @@ class FlatRegistrar:
         result.warnings = warnings
         return result
 
-    def _estimate(self, src: np.ndarray, tgt: np.ndarray, pyr_src: Pyramid, pyr_tgt: Pyramid,
-                  initial_guess: np.ndarray | None, timer: StageTimer, heading_deg: float = 0.0) -> _Estimate:
-        """The network, robust estimation and refinement for one heading of the source (``heading_deg`` about z:
-        the network sees the source turned by it; its matches are mapped back, so the estimate is T_target_source
-        of the clouds as given)."""
+    def _matches(self, pyr_src: Pyramid, pyr_tgt: Pyramid, timer: StageTimer,
+                 heading_deg: float = 0.0) -> tuple[Correspondences, np.ndarray]:
+        """The network's correspondences and their patch indices, the source seen turned by ``heading_deg`` about
+        z and its matches mapped back into the source frame as given."""
         source_pyramid = pyr_src
         rotation = None
         if heading_deg:
@@ -180,9 +181,20 @@ class FlatRegistrar:
             matched_source = matched_source @ rotation   # row vectors: turned = p R^T, so p = turned R
         corr = Correspondences(matched_source, output.corr_target.double().cpu().numpy(),
                                output.corr_scores.double().cpu().numpy())
-        patch = output.corr_patch.cpu().numpy()
+        return corr, output.corr_patch.cpu().numpy()
+
+    def _estimate(self, src: np.ndarray, tgt: np.ndarray, pyr_src: Pyramid, pyr_tgt: Pyramid,
+                  initial_guess: np.ndarray | None, timer: StageTimer) -> _Estimate:
+        """The network, robust estimation and refinement of the pair as given."""
+        corr, patch = self._matches(pyr_src, pyr_tgt, timer)
         with timer.stage("estimation"):
             estimate = estimate_transform(corr, patch, self.cfg["estimation"], seed=self.seed)
+        return self._finish(src, tgt, corr, patch, estimate, initial_guess, timer)
+
+    def _finish(self, src: np.ndarray, tgt: np.ndarray, corr: Correspondences, patch: np.ndarray,
+                estimate: tuple[np.ndarray, np.ndarray, float] | None, initial_guess: np.ndarray | None,
+                timer: StageTimer, heading_deg: float = 0.0, hypothesis: int = 0) -> _Estimate:
+        """One estimate refined (or, when it failed, ICP from the initial guess) and scored."""
         if estimate is None and (initial_guess is None or self.refine_method == "none"):
             return _Estimate.failed(f"estimation failed: {len(corr)} correspondences, too few consistent",
                                     heading_deg)
@@ -214,20 +226,37 @@ class FlatRegistrar:
         inliers = int(inlier_mask.sum())
         confidence = float(inliers / max(len(corr), 1)) * min(1.0, inliers / 50.0)
         return _Estimate(heading_deg, warnings, "", corr, inlier_mask, inlier_rmse, T_learned, T_final, refinement,
-                         confidence)
+                         confidence, patch, hypothesis)
+
+    def _candidates(self, first: _Estimate, src: np.ndarray, tgt: np.ndarray, pyr_src: Pyramid, pyr_tgt: Pyramid,
+                    timer: StageTimer) -> Iterator[_Estimate]:
+        """What the heading search weighs against the first estimate: the further RANSAC hypotheses of its
+        matches, then up to ``hypotheses`` of each turned source's. None starts from the initial guess: the first
+        estimate already did when its learned estimate failed."""
+        count = self.heading_search.hypotheses
+        cfg = self.cfg["estimation"]
+        if not first.failure and first.inlier_mask.any():
+            with timer.stage("estimation"):
+                further = sequential_estimates(first.corr, first.patch, cfg, count - 1, [first.T_learned], self.seed)
+            for k, estimate in enumerate(further, start=1):
+                yield self._finish(src, tgt, first.corr, first.patch, estimate, None, timer, 0.0, k)
+        for angle in self.heading_search.angles_deg:
+            corr, patch = self._matches(pyr_src, pyr_tgt, timer, angle)
+            with timer.stage("estimation"):
+                estimates = sequential_estimates(corr, patch, cfg, count, seed=self.seed)
+            for k, estimate in enumerate(estimates):
+                yield self._finish(src, tgt, corr, patch, estimate, None, timer, angle, k)
 
     def _search_headings(self, first: _Estimate, src: np.ndarray, tgt: np.ndarray, pyr_src: Pyramid,
                          pyr_tgt: Pyramid, timer: StageTimer) -> _Estimate:
-        """The first estimate, or the turned one that fits the clouds best when it beats the first by the preset's
-        ``min_fit_gain`` (any that succeeds when the first failed); see :mod:`heading_search`. A turned source is
-        not refined from the initial guess when its learned estimate fails: the first estimate already was."""
+        """The first estimate, or the candidate that fits the clouds best when it beats the first by the preset's
+        ``min_fit_gain`` (any that succeeds when the first failed); see :mod:`heading_search`."""
         search = self.heading_search
         with timer.stage("heading_search"):
             scorer = FitScorer(pyr_src.points[0].cpu().numpy(), pyr_tgt.points[0].cpu().numpy(), search.fit_radius)
             first_fit = None if first.failure else scorer.fit(first.T_final)
         best, best_fit = None, -1.0
-        for angle in search.angles_deg:
-            candidate = self._estimate(src, tgt, pyr_src, pyr_tgt, None, timer, heading_deg=angle)
+        for candidate in self._candidates(first, src, tgt, pyr_src, pyr_tgt, timer):
             if candidate.failure:
                 continue
             with timer.stage("heading_search"):
@@ -237,9 +266,11 @@ class FlatRegistrar:
         if best is None or (first_fit is not None and best_fit <= first_fit + search.min_fit_gain):
             return first
         straight = "failed" if first_fit is None else (f"confidence {first.confidence:.4f}, fit {first_fit:.3f}")
-        best.warnings.insert(0, f"heading search: the source turned {best.heading_deg:g} deg about z fits "
-                                f"{best_fit:.3f} of it within {search.fit_radius:g} m; the estimate at its own "
-                                f"heading ({straight}) is replaced")
+        which = (f"the source turned {best.heading_deg:g} deg about z" if best.heading_deg
+                 else "the source at its own heading")
+        best.warnings.insert(0, f"heading search: RANSAC hypothesis {best.hypothesis + 1} with {which} fits "
+                                f"{best_fit:.3f} of it within {search.fit_radius:g} m; the first estimate "
+                                f"({straight}) is replaced")
         return best
 
     def register(self, source: np.ndarray, target: np.ndarray,

@@ -1,16 +1,20 @@
-"""Heading search: when the learned estimate is doubtful, present the source to the network turned about its z axis
-and keep the heading whose registration fits the clouds best.
+"""Heading search: when the learned estimate is doubtful, weigh other candidates - the source presented to the
+network turned about its z axis, and further RANSAC hypotheses of each heading's matches - and keep the one whose
+registration fits the clouds best.
 
 Why: the outdoor network is trained as the paper trains on KITTI, with no rotation augmentation, so its KPConv
 features depend on the heading a scan is seen at. Pairs taken across a 90-degree turn, or a loop closed driving the
 other way, then get almost no right correspondences at the heading they come in, while the same pair with the source
-turned by the right multiple of 90 degrees registers. The search costs nothing on confident pairs: it runs only when
-the first estimate failed or its confidence is below ``heading_search.below_confidence`` (outdoor 0.03: on the
-selection set of 192 pairs the 3 wrong estimates read 0.003-0.006 and 38 pairs fall below 0.03; wrong estimates of
-reversed pairs reach 0.028), tries each of ``angles_deg`` and keeps the turned registration that fits best, if its
-fit beats the first one's by ``min_fit_gain``. The outdoor presets try 90, 180 and 270 degrees: 180 for loops closed
-driving the other way (the first 48 pairs of the KITTI-protocol test set with the source turned by 180 degrees: none
-registered without the search, 47 with it; see the outdoor model card).
+turned by the right multiple of 90 degrees registers. And on a straight street the best RANSAC consensus can be a
+slide along it while the truth is the next hypothesis: ``hypotheses`` estimates per heading, each from the matches
+the ones before it leave (:func:`flat_ros.registration.estimation.sequential_estimates`). The search costs nothing
+on confident pairs: it runs only when the first estimate failed or its confidence is below
+``heading_search.below_confidence`` (outdoor 0.03: on the selection set of 192 pairs the 3 wrong estimates read
+0.003-0.006 and 38 pairs fall below 0.03; wrong estimates of reversed pairs reach 0.028), tries each of
+``angles_deg`` and keeps the candidate that fits best, if its fit beats the first one's by ``min_fit_gain``. The
+outdoor presets try 90, 180 and 270 degrees (180 for loops closed driving the other way: the first 48 pairs of the
+KITTI-protocol test set with the source turned by 180 degrees register none without the search) and 3 hypotheses
+per heading; see the outdoor model card for what each part adds.
 
 Fit: the fraction of the preprocessed source points with a preprocessed target point within ``fit_radius`` under the
 final transform. Confidence cannot choose here: a turned source's right estimate can rest on fewer consistent matches
@@ -36,6 +40,15 @@ from flat_ros.geometry.pyramid import Pyramid
 from flat_ros.geometry.transforms import apply_transform
 
 SECTION = "heading_search"
+#: Most RANSAC hypotheses per heading (each costs a RANSAC and an ICP).
+MAX_HYPOTHESES = 10
+
+
+def _integer(value: Any, key: str) -> int:
+    """``value`` as an int when it is one (YAML may give 3 or 3.0), else a clear error."""
+    if isinstance(value, bool) or not float(value).is_integer():
+        raise ValueError(f"{SECTION}.{key} must be an integer, got {value!r}")
+    return int(value)
 
 
 @dataclass(frozen=True)
@@ -46,6 +59,7 @@ class HeadingSearch:
     angles_deg: tuple[float, ...] = ()
     min_fit_gain: float = 0.0
     fit_radius: float = 1.0
+    hypotheses: int = 1
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.below_confidence <= 1.0:
@@ -58,6 +72,8 @@ class HeadingSearch:
                              "the turns to try (outdoor presets: [90, 180, 270]) or set below_confidence to 0")
         if not 0.0 <= self.min_fit_gain < 1.0:
             raise ValueError(f"{SECTION}.min_fit_gain must be in [0, 1), got {self.min_fit_gain}")
+        if not 1 <= self.hypotheses <= MAX_HYPOTHESES:
+            raise ValueError(f"{SECTION}.hypotheses must be an integer in [1, {MAX_HYPOTHESES}], got {self.hypotheses}")
         if not (math.isfinite(self.fit_radius) and self.fit_radius > 0.0):
             raise ValueError(f"{SECTION}.fit_radius must be > 0 (m), got {self.fit_radius}")
 
@@ -67,7 +83,7 @@ class HeadingSearch:
         section = cfg.get(SECTION) or {}
         if not isinstance(section, dict):
             raise ValueError(f"{SECTION} must be a mapping, got {type(section).__name__}")
-        known = {"below_confidence", "angles_deg", "min_fit_gain", "fit_radius"}
+        known = {"below_confidence", "angles_deg", "min_fit_gain", "fit_radius", "hypotheses"}
         unknown = sorted(set(section) - known)
         if unknown:
             raise ValueError(f"{SECTION}: unknown keys {unknown} (known: {sorted(known)})")
@@ -78,7 +94,8 @@ class HeadingSearch:
             return cls(below_confidence=float(section.get("below_confidence", 0.0)),
                        angles_deg=tuple(float(a) for a in angles),
                        min_fit_gain=float(section.get("min_fit_gain", 0.0)),
-                       fit_radius=float(section.get("fit_radius", 1.0)))
+                       fit_radius=float(section.get("fit_radius", 1.0)),
+                       hypotheses=_integer(section.get("hypotheses", 1), "hypotheses"))
         except (TypeError, ValueError) as error:
             if str(error).startswith(SECTION):
                 raise
