@@ -35,7 +35,7 @@ def estimate_transform(corr: Correspondences, patch_index: np.ndarray, cfg: dict
     inliers = np.asarray(inliers, dtype=bool)
     if inliers.sum() < 3 or not np.isfinite(T).all():
         return None
-    residual = np.linalg.norm(corr.source[inliers] @ T[:3, :3].T + T[:3, 3] - corr.target[inliers], axis=1)
+    residual = _residuals(corr, T)[inliers]
     return T, inliers, float(np.sqrt(np.mean(residual ** 2)))
 
 
@@ -57,8 +57,7 @@ def _ransac(corr: Correspondences, cfg: dict[str, Any], seed: int, seeded: bool)
     ransac = seeded_ransac_correspondences if seeded else ransac_correspondences
     T, _ = ransac(source, target, distance, int(cfg["ransac_max_iterations"]), float(cfg["ransac_confidence"]),
                   seed=seed)
-    residual = np.linalg.norm(corr.source @ T[:3, :3].T + T[:3, 3] - corr.target, axis=1)
-    return T, residual < distance
+    return T, _residuals(corr, T) < distance
 
 
 #: A further hypothesis leaves out the matches within this many ``ransac_distance`` of the hypotheses before it.

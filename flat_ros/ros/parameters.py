@@ -89,8 +89,9 @@ SPECS: tuple[ParamSpec, ...] = (
     _spec("max_correspondences", 0, "matching", "Cap on coarse correspondences (flat); 0: the preset's.",
           low=0, high=100_000),
     _spec("estimator", "", "estimation", "Transform estimator (flat); empty: the preset's.", choices=ESTIMATORS),
-    _spec("heading_search_below_confidence", -1.0, "estimation", "Retry an estimate below this confidence with the "
-          "source turned about z (flat; outdoor presets 0.03); 0: off, -1: the preset's.", low=-1.0, high=1.0),
+    _spec("heading_search_below_confidence", -1.0, "estimation", "Below this confidence, weigh the source turned "
+          "about z and further RANSAC hypotheses (flat; outdoor presets 0.03); 0: off, -1: the preset's.",
+          low=-1.0, high=1.0),
     # input admission
     _spec("min_points", 50, "input", "Clouds with fewer finite points are dropped (too_few_points).", live=True,
           low=1, high=1_000_000),
