@@ -81,9 +81,7 @@ class FpfhRansacRegistrar:
             return RegistrationResult.failed("RANSAC found fewer than 3 consistent correspondences", self.name,
                                              timings=timings, num_source_points=len(src), num_target_points=len(tgt))
         matches = Correspondences(src_pts[corr[:, 0]], tgt_pts[corr[:, 1]], np.ones(corr.shape[0]))
-        residual = np.linalg.norm(matches.source @ T[:3, :3].T + T[:3, 3] - matches.target, axis=1)
-        inliers = residual < distance
-        rmse = float(np.sqrt(np.mean(residual[inliers] ** 2))) if inliers.any() else float("inf")
+        inliers, rmse = matches.consensus(T, distance)
         return RegistrationResult(T_target_source=T, correspondences=matches, inlier_mask=inliers, inlier_rmse=rmse,
                                   timings=timings, device=self.device, method=self.name, success=True,
                                   confidence=float(ransac.fitness), num_source_points=len(src),

@@ -35,7 +35,7 @@ def estimate_transform(corr: Correspondences, patch_index: np.ndarray, cfg: dict
     inliers = np.asarray(inliers, dtype=bool)
     if inliers.sum() < 3 or not np.isfinite(T).all():
         return None
-    residual = _residuals(corr, T)[inliers]
+    residual = corr.residuals(T)[inliers]
     return T, inliers, float(np.sqrt(np.mean(residual ** 2)))
 
 
@@ -57,7 +57,7 @@ def _ransac(corr: Correspondences, cfg: dict[str, Any], seed: int, seeded: bool)
     ransac = seeded_ransac_correspondences if seeded else ransac_correspondences
     T, _ = ransac(source, target, distance, int(cfg["ransac_max_iterations"]), float(cfg["ransac_confidence"]),
                   seed=seed)
-    return T, _residuals(corr, T) < distance
+    return T, corr.residuals(T) < distance
 
 
 #: A further hypothesis leaves out the matches within this many ``ransac_distance`` of the hypotheses before it.
@@ -78,23 +78,15 @@ def sequential_estimates(corr: Correspondences, patch_index: np.ndarray, cfg: di
     reach = HYPOTHESIS_EXCLUSION * float(cfg["ransac_distance"])
     keep = np.ones(len(corr), dtype=bool)
     for T in exclude:
-        keep &= _residuals(corr, T) >= reach
+        keep &= corr.residuals(T) >= reach
     estimates: list[tuple[np.ndarray, np.ndarray, float]] = []
     while len(estimates) < count and keep.sum() >= 3:
         subset = Correspondences(corr.source[keep], corr.target[keep], np.asarray(corr.scores)[keep])
         estimate = estimate_transform(subset, np.asarray(patch_index)[keep], cfg, seed=seed)
         if estimate is None:
             break
-        residual = _residuals(corr, estimate[0])
         if not keep.all():
-            inliers = residual < float(cfg["ransac_distance"])
-            rmse = float(np.sqrt(np.mean(residual[inliers] ** 2))) if inliers.any() else float("inf")
-            estimate = (estimate[0], inliers, rmse)
+            estimate = (estimate[0], *corr.consensus(estimate[0], float(cfg["ransac_distance"])))
         estimates.append(estimate)
-        keep &= residual >= reach
+        keep &= corr.residuals(estimate[0]) >= reach
     return estimates
-
-
-def _residuals(corr: Correspondences, T: np.ndarray) -> np.ndarray:
-    """Distances between each source match moved by T and its target match."""
-    return np.linalg.norm(corr.source @ T[:3, :3].T + T[:3, 3] - corr.target, axis=1)

@@ -27,6 +27,17 @@ class Correspondences:
     def __len__(self) -> int:
         return int(self.source.shape[0])
 
+    def residuals(self, T: np.ndarray) -> np.ndarray:
+        """(n,) distances between each source point moved by T (T_target_source) and its target point."""
+        return np.linalg.norm(self.source @ T[:3, :3].T + T[:3, 3] - self.target, axis=1)
+
+    def consensus(self, T: np.ndarray, distance: float) -> tuple[np.ndarray, float]:
+        """The matches T maps within ``distance`` (a mask) and their RMS residual (inf when there are none)."""
+        residual = self.residuals(T)
+        inliers = residual < distance
+        rmse = float(np.sqrt(np.mean(residual[inliers] ** 2))) if inliers.any() else float("inf")
+        return inliers, rmse
+
 
 @dataclass
 class RefinementInfo:
