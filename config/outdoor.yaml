@@ -91,3 +91,4 @@ heading_search:                    # a doubtful estimate is retried with the sou
   min_fit_gain: 0.02               # a candidate replaces the estimate only if its fit is higher by this much
   fit_radius: 0.3                  # fit: share of source points this close to the target (m; 1.0 prefers flipped streets)
   hypotheses: 3                    # RANSAC hypotheses per heading (sequential: each on the matches the others leave)
+  scales: [0.85, 1.15]             # input scales tried besides 1, every heading at each (trained with scales 0.8-1.2)

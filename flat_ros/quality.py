@@ -66,6 +66,7 @@ class QualityReport:
     icp_rotation_deg: float
     degeneracy: str
     source_heading_deg: float = 0.0   # the heading search's turn of the source (0: the estimate at its own heading)
+    input_scale: float = 1.0          # the heading search's scale of both clouds (1: as given)
 
     def as_dict(self) -> dict[str, object]:
         """Plain values, for diagnostics and JSON."""
@@ -120,7 +121,8 @@ def assess(result: RegistrationResult, thresholds: QualityThresholds) -> Quality
                          failed_checks=tuple(name for name, _ in failures), inliers=result.inliers,
                          inlier_ratio=float(result.inlier_ratio), rmse=rmse, confidence=float(result.confidence),
                          fitness=fitness, icp_translation=icp_t, icp_rotation_deg=icp_r, degeneracy=degenerate,
-                         source_heading_deg=float(result.source_heading_deg))
+                         source_heading_deg=float(result.source_heading_deg),
+                         input_scale=float(result.input_scale))
 
 
 @dataclass

@@ -8,9 +8,11 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from flat_ros.data.simulator import simulate_pair
 from flat_ros.evaluation.metrics import protocol_for_category, registration_rmse, rre_deg, rte
+from flat_ros.geometry.preprocess import preprocess_cloud
 from flat_ros.geometry.pyramid import build_pyramid
 from flat_ros.quality import QualityThresholds, assess
 from flat_ros.registration.flat_registrar import FlatRegistrar
@@ -42,18 +44,46 @@ def test_settings_from_a_preset_and_off_without_a_section():
     ({"below_confidence": 1.5}, "below_confidence"),
     ({"angles_deg": [90, 360]}, "multiples of 360"),
     ({"angles_deg": [float("nan")]}, "finite"),
-    ({"angles_deg": 90}, "list of degrees"),
+    ({"angles_deg": 90}, "angles_deg must be a list"),
     ({"min_fit_gain": -0.1}, "min_fit_gain"),
     ({"fit_radius": 0}, "fit_radius"),
     ({"fit_radius": "far"}, "must be numbers"),
     ({"below_confidnce": 0.1}, "unknown keys"),
-    ({"below_confidence": 0.1}, "angles_deg is empty"),
+    ({"below_confidence": 0.1}, "angles_deg and scales are empty"),
+    ({"scales": [1.0]}, "other than 1"),
+    ({"scales": [0.1]}, "scales must be input scales in"),
+    ({"scales": [float("inf")]}, "scales must be input scales in"),
+    ({"scales": 1.15}, "scales must be a list"),
     ({"hypotheses": 0}, "hypotheses must be an integer in"),
     ({"hypotheses": 2.5}, "hypotheses must be an integer"),
 ])
 def test_bad_settings_are_clear_errors(section, message):
     with pytest.raises(ValueError, match=message):
         HeadingSearch.from_config({"heading_search": section})
+
+
+def test_views_are_the_turns_then_every_heading_at_each_other_scale():
+    search = HeadingSearch(below_confidence=0.03, angles_deg=(90.0, 180.0), scales=(0.85, 1.15))
+    assert search.views() == [(1.0, 90.0), (1.0, 180.0), (0.85, 0.0), (0.85, 90.0), (0.85, 180.0),
+                              (1.15, 0.0), (1.15, 90.0), (1.15, 180.0)]
+    scales_only = HeadingSearch(below_confidence=0.03, scales=(0.9,))
+    assert scales_only.enabled and scales_only.views() == [(0.9, 0.0)]
+
+
+def test_a_scaled_pyramid_is_the_cloud_voxelised_finer_and_scaled_up():
+    """The network sees a scaled view at its own voxel: a cloud at scale 2 is voxelised at half the voxel and its
+    points then lie a preset voxel apart, as at scale 1, with more of them."""
+    registrar = FlatRegistrar("outdoor")
+    voxel = float(registrar.cfg["preprocessing"]["voxel_size"])
+    x, y = np.meshgrid(np.arange(2.0, 14.0, 0.06), np.arange(2.0, 14.0, 0.06))
+    cloud = np.stack([x.ravel(), y.ravel(), 0.1 * np.sin(x.ravel())], axis=1).astype(np.float32)   # a dense ground
+    plain = registrar.scaled_pyramid(cloud, "source", [])
+    scaled = registrar.scaled_pyramid(cloud, "source", [], 2.0)
+    finer = preprocess_cloud(cloud, voxel / 2.0, None, registrar.cfg["preprocessing"]["range_crop"])
+    np.testing.assert_allclose(scaled.points[0].numpy(), finer * 2.0, atol=1e-4)
+    assert scaled.points[0].shape[0] > 3 * plain.points[0].shape[0]
+    spacing = cKDTree(scaled.points[0].numpy()).query(scaled.points[0].numpy(), k=2)[0][:, 1]
+    assert voxel * 0.5 < np.median(spacing) < voxel * 1.5
 
 
 def test_registrar_refuses_bad_settings_when_built():
@@ -154,7 +184,7 @@ def test_a_slide_along_a_street_is_corrected_by_a_further_hypothesis():
     """Test pair 1 300 056: the best RANSAC consensus slides the scan 6.7 m along the street; the next hypothesis of
     the same matches is the truth, and it lays more of the source onto the target."""
     pair = simulate_pair("outdoor", 1300056, (0.1, 0.95), separation_range_m=(10, 15))
-    one_hypothesis = FlatRegistrar("outdoor", overrides={"heading_search": {"hypotheses": 1}})
+    one_hypothesis = FlatRegistrar("outdoor", overrides={"heading_search": {"hypotheses": 1, "scales": []}})
     one = one_hypothesis.register(pair.source, pair.target)
     three = FlatRegistrar("outdoor").register(pair.source, pair.target)
     assert not registered(pair, one)

@@ -92,6 +92,7 @@ class PairRecord:
     sampled: dict[int, tuple[float, bool]] = field(default_factory=dict)   # k -> (inlier ratio, success)
     warnings: list[str] = field(default_factory=list)
     source_heading_deg: float = 0.0   # FLAT's heading search: the turn of the source it kept (0: none)
+    input_scale: float = 1.0          # ... and the scale of the clouds it kept (1: none)
 
     @property
     def ambiguous(self) -> bool:
@@ -107,6 +108,7 @@ class PairRecord:
                 "num_correspondences": self.num_correspondences, "status": self.status, "reason": self.reason,
                 "protocol": self.protocol, "fitness": self.fitness, "fitness_gt": self.fitness_gt,
                 "ambiguous": self.ambiguous, "source_heading_deg": self.source_heading_deg,
+                "input_scale": self.input_scale,
                 "sampled": {str(k): {"inlier_ratio": ir, "success": ok} for k, (ir, ok) in self.sampled.items()}}
 
 
@@ -202,7 +204,8 @@ def score_results(pair: PairSpec, source: np.ndarray, target: np.ndarray,
             rre=errors[0], rte=errors[1], rmse=errors[2], success=bool(result.success and protocol.success(*errors)),
             inlier_ratio=ratio, num_correspondences=len(corr), status=result.status, reason=result.reason,
             protocol=protocol.name, fitness=fitness, fitness_gt=fitness_gt, sampled=sampled,
-            warnings=list(result.warnings), source_heading_deg=float(result.source_heading_deg)))
+            warnings=list(result.warnings), source_heading_deg=float(result.source_heading_deg),
+            input_scale=float(result.input_scale)))
     return records
 
 

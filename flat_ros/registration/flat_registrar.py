@@ -77,6 +77,7 @@ class _Estimate:
     confidence: float = 0.0
     patch: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     hypothesis: int = 0   # 0: the best RANSAC consensus of its heading's matches, k: the (k+1)-th (sequential)
+    scale: float = 1.0    # the scale both clouds were shown to the network at (heading search)
 
     @classmethod
     def failed(cls, reason: str, heading_deg: float, warnings: list[str] | None = None) -> _Estimate:
@@ -131,10 +132,12 @@ class FlatRegistrar:
                                 float(pre["radius_factor"]), list(pre["neighbor_limits"]))
         return pyramid.to(self.torch_device)
 
-    def _prepare(self, points: np.ndarray, name: str, warnings: list[str]) -> np.ndarray:
+    def _prepare(self, points: np.ndarray, name: str, warnings: list[str], scale: float = 1.0) -> np.ndarray:
+        """The cloud cropped and voxelised at the preset's voxel divided by ``scale`` (the heading search's scaled
+        views), capped, and checked for enough points."""
         pre = self.cfg["preprocessing"]
         crop = pre.get("range_crop")
-        cloud = preprocess_cloud(points, float(pre["voxel_size"]), None, tuple(crop) if crop else None,
+        cloud = preprocess_cloud(points, float(pre["voxel_size"]) / scale, None, tuple(crop) if crop else None,
                                  seed=self.seed)
         cap = pre.get("max_points")
         if cap and cloud.shape[0] > int(cap):
@@ -153,9 +156,15 @@ class FlatRegistrar:
         if kind:
             raise InvalidCloudError("degenerate", f"{name} cloud is degenerate ({kind}): the relative pose is not "
                                     "observable")
-        pyramid = self._pyramid(self._prepare(cloud, name, warnings))
+        return cloud, self.scaled_pyramid(cloud, name, warnings)
+
+    def scaled_pyramid(self, cloud: np.ndarray, name: str, warnings: list[str], scale: float = 1.0) -> Pyramid:
+        """The pyramid of a cleaned cloud as the network sees it scaled by ``scale``: voxelised at the preset's
+        voxel over ``scale``, then scaled, so that its points lie a voxel apart as at scale 1 (InvalidCloudError
+        when too few points or too many superpoints remain)."""
+        pyramid = self._pyramid(self._prepare(cloud, name, warnings, scale) * np.float32(scale))
         _check_superpoints(pyramid, name)
-        return cloud, pyramid
+        return pyramid
 
     def _failure(self, reason: str, timer: StageTimer, warnings: list[str], num_source_points: int,
                  num_target_points: int) -> RegistrationResult:
@@ -165,10 +174,10 @@ class FlatRegistrar:
         result.warnings = warnings
         return result
 
-    def _matches(self, pyr_src: Pyramid, pyr_tgt: Pyramid, timer: StageTimer,
-                 heading_deg: float = 0.0) -> tuple[Correspondences, np.ndarray]:
+    def _matches(self, pyr_src: Pyramid, pyr_tgt: Pyramid, timer: StageTimer, heading_deg: float = 0.0,
+                 scale: float = 1.0) -> tuple[Correspondences, np.ndarray]:
         """The network's correspondences and their patch indices, the source seen turned by ``heading_deg`` about
-        z and its matches mapped back into the source frame as given."""
+        z, of pyramids scaled by ``scale``; the matches mapped back into the frames and units as given."""
         source_pyramid = pyr_src
         rotation = None
         if heading_deg:
@@ -179,7 +188,7 @@ class FlatRegistrar:
         matched_source = output.corr_source.double().cpu().numpy()
         if rotation is not None:
             matched_source = matched_source @ rotation   # row vectors: turned = p R^T, so p = turned R
-        corr = Correspondences(matched_source, output.corr_target.double().cpu().numpy(),
+        corr = Correspondences(matched_source / scale, output.corr_target.double().cpu().numpy() / scale,
                                output.corr_scores.double().cpu().numpy())
         return corr, output.corr_patch.cpu().numpy()
 
@@ -193,7 +202,7 @@ class FlatRegistrar:
 
     def _finish(self, src: np.ndarray, tgt: np.ndarray, corr: Correspondences, patch: np.ndarray,
                 estimate: tuple[np.ndarray, np.ndarray, float] | None, initial_guess: np.ndarray | None,
-                timer: StageTimer, heading_deg: float = 0.0, hypothesis: int = 0) -> _Estimate:
+                timer: StageTimer, heading_deg: float = 0.0, hypothesis: int = 0, scale: float = 1.0) -> _Estimate:
         """One estimate refined (or, when it failed, ICP from the initial guess) and scored."""
         if estimate is None and (initial_guess is None or self.refine_method == "none"):
             return _Estimate.failed(f"estimation failed: {len(corr)} correspondences, too few consistent",
@@ -226,13 +235,14 @@ class FlatRegistrar:
         inliers = int(inlier_mask.sum())
         confidence = float(inliers / max(len(corr), 1)) * min(1.0, inliers / 50.0)
         return _Estimate(heading_deg, warnings, "", corr, inlier_mask, inlier_rmse, T_learned, T_final, refinement,
-                         confidence, patch, hypothesis)
+                         confidence, patch, hypothesis, scale)
 
     def _candidates(self, first: _Estimate, src: np.ndarray, tgt: np.ndarray, pyr_src: Pyramid, pyr_tgt: Pyramid,
                     timer: StageTimer) -> Iterator[_Estimate]:
         """What the heading search weighs against the first estimate: the further RANSAC hypotheses of its
-        matches, then up to ``hypotheses`` of each turned source's. None starts from the initial guess: the first
-        estimate already did when its learned estimate failed."""
+        matches, then up to ``hypotheses`` of each other view's (turned source, scaled clouds). None starts from
+        the initial guess: the first estimate already did when its learned estimate failed. A scale whose clouds
+        cannot be prepared (too many superpoints) is skipped with a warning on the first estimate."""
         count = self.heading_search.hypotheses
         cfg = self.cfg["estimation"]
         if not first.failure and first.inlier_mask.any():
@@ -240,12 +250,23 @@ class FlatRegistrar:
                 further = sequential_estimates(first.corr, first.patch, cfg, count - 1, [first.T_learned], self.seed)
             for k, estimate in enumerate(further, start=1):
                 yield self._finish(src, tgt, first.corr, first.patch, estimate, None, timer, 0.0, k)
-        for angle in self.heading_search.angles_deg:
-            corr, patch = self._matches(pyr_src, pyr_tgt, timer, angle)
+        pyramids = {1.0: (pyr_src, pyr_tgt)}
+        for scale, angle in self.heading_search.views():
+            if scale not in pyramids:
+                try:
+                    with timer.stage("heading_search"):
+                        pyramids[scale] = self.runner.both(self.scaled_pyramid, (src, "source", [], scale),
+                                                           (tgt, "target", [], scale))
+                except InvalidCloudError as error:
+                    pyramids[scale] = None
+                    first.warnings.append(f"heading search: scale {scale:g} skipped: {error}")
+            if pyramids[scale] is None:
+                continue
+            corr, patch = self._matches(*pyramids[scale], timer, angle, scale)
             with timer.stage("estimation"):
                 estimates = sequential_estimates(corr, patch, cfg, count, seed=self.seed)
             for k, estimate in enumerate(estimates):
-                yield self._finish(src, tgt, corr, patch, estimate, None, timer, angle, k)
+                yield self._finish(src, tgt, corr, patch, estimate, None, timer, angle, k, scale)
 
     def _search_headings(self, first: _Estimate, src: np.ndarray, tgt: np.ndarray, pyr_src: Pyramid,
                          pyr_tgt: Pyramid, timer: StageTimer) -> _Estimate:
@@ -268,6 +289,8 @@ class FlatRegistrar:
         straight = "failed" if first_fit is None else (f"confidence {first.confidence:.4f}, fit {first_fit:.3f}")
         which = (f"the source turned {best.heading_deg:g} deg about z" if best.heading_deg
                  else "the source at its own heading")
+        if best.scale != 1.0:
+            which += f", both clouds scaled by {best.scale:g}"
         best.warnings.insert(0, f"heading search: RANSAC hypothesis {best.hypothesis + 1} with {which} fits "
                                 f"{best_fit:.3f} of it within {search.fit_radius:g} m; the first estimate "
                                 f"({straight}) is replaced")
@@ -307,7 +330,7 @@ class FlatRegistrar:
             inlier_rmse=chosen.inlier_rmse, timings=dict(timer.seconds), device=self.device, method=self.name,
             success=True, confidence=chosen.confidence, T_learned=chosen.T_learned, refinement=refinement,
             num_source_points=len(src), num_target_points=len(tgt), warnings=warnings,
-            source_heading_deg=chosen.heading_deg)
+            source_heading_deg=chosen.heading_deg, input_scale=chosen.scale)
         if refinement is not None:
             result.covariance = refinement.covariance
         return result

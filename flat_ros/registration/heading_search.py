@@ -1,6 +1,6 @@
 """Heading search: when the learned estimate is doubtful, weigh other candidates - the source presented to the
-network turned about its z axis, and further RANSAC hypotheses of each heading's matches - and keep the one whose
-registration fits the clouds best.
+network turned about its z axis, both clouds presented at other scales, and further RANSAC hypotheses of each such
+view's matches - and keep the one whose registration fits the clouds best.
 
 Why: the outdoor network is trained as the paper trains on KITTI, with no rotation augmentation, so its KPConv
 features depend on the heading a scan is seen at. Pairs taken across a 90-degree turn, or a loop closed driving the
@@ -15,6 +15,12 @@ on confident pairs: it runs only when the first estimate failed or its confidenc
 outdoor presets try 90, 180 and 270 degrees (180 for loops closed driving the other way: the first 48 pairs of the
 KITTI-protocol test set with the source turned by 180 degrees register none without the search) and 3 hypotheses
 per heading; see the outdoor model card for what each part adds.
+
+Scales: at a corner a wrong 90-degree estimate can fit almost as well as the truth, and the network's matches
+change with the voxel grid it sees. ``scales`` runs every heading again on both clouds voxelised at the preset's
+voxel over the scale and then scaled by it, so that the network sees its usual point spacing over a finer (scale
+above 1) or coarser grid of the same scene; inside the range of the training's scale augmentation (outdoor 0.8-1.2,
+the paper's) this is a view the network was trained on. The matches are scaled back before estimation.
 
 Fit: the fraction of the preprocessed source points with a preprocessed target point within ``fit_radius`` under the
 final transform. Confidence cannot choose here: a turned source's right estimate can rest on fewer consistent matches
@@ -42,6 +48,8 @@ from flat_ros.geometry.transforms import apply_transform
 SECTION = "heading_search"
 #: Most RANSAC hypotheses per heading (each costs a RANSAC and an ICP).
 MAX_HYPOTHESES = 10
+#: Range of the input scales tried: the outdoor network is trained with scale augmentation 0.8-1.2 (the paper's).
+MIN_SCALE, MAX_SCALE = 0.5, 2.0
 
 
 def _integer(value: Any, key: str) -> int:
@@ -60,6 +68,7 @@ class HeadingSearch:
     min_fit_gain: float = 0.0
     fit_radius: float = 1.0
     hypotheses: int = 1
+    scales: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.below_confidence <= 1.0:
@@ -67,9 +76,13 @@ class HeadingSearch:
         if not all(math.isfinite(a) and 0.0 < a % 360.0 for a in self.angles_deg):
             raise ValueError(f"{SECTION}.angles_deg must be finite angles that are not multiples of 360, got "
                              f"{list(self.angles_deg)}")
-        if self.below_confidence > 0.0 and not self.angles_deg:
-            raise ValueError(f"{SECTION}.below_confidence is {self.below_confidence} but angles_deg is empty: give "
-                             "the turns to try (outdoor presets: [90, 180, 270]) or set below_confidence to 0")
+        if not all(math.isfinite(s) and MIN_SCALE <= s <= MAX_SCALE and s != 1.0 for s in self.scales):
+            raise ValueError(f"{SECTION}.scales must be input scales in [{MIN_SCALE}, {MAX_SCALE}] other than 1, got "
+                             f"{list(self.scales)}")
+        if self.below_confidence > 0.0 and not (self.angles_deg or self.scales):
+            raise ValueError(f"{SECTION}.below_confidence is {self.below_confidence} but angles_deg and scales are "
+                             "empty: give the turns or scales to try (outdoor presets: angles_deg [90, 180, 270], "
+                             "scales [0.85, 1.15]) or set below_confidence to 0")
         if not 0.0 <= self.min_fit_gain < 1.0:
             raise ValueError(f"{SECTION}.min_fit_gain must be in [0, 1), got {self.min_fit_gain}")
         if not 1 <= self.hypotheses <= MAX_HYPOTHESES:
@@ -83,16 +96,19 @@ class HeadingSearch:
         section = cfg.get(SECTION) or {}
         if not isinstance(section, dict):
             raise ValueError(f"{SECTION} must be a mapping, got {type(section).__name__}")
-        known = {"below_confidence", "angles_deg", "min_fit_gain", "fit_radius", "hypotheses"}
+        known = {"below_confidence", "angles_deg", "min_fit_gain", "fit_radius", "hypotheses", "scales"}
         unknown = sorted(set(section) - known)
         if unknown:
             raise ValueError(f"{SECTION}: unknown keys {unknown} (known: {sorted(known)})")
         angles = section.get("angles_deg") or ()
-        if not isinstance(angles, (list, tuple)):
-            raise ValueError(f"{SECTION}.angles_deg must be a list of degrees, got {angles!r}")
+        scales = section.get("scales") or ()
+        for key, values in (("angles_deg", angles), ("scales", scales)):
+            if not isinstance(values, (list, tuple)):
+                raise ValueError(f"{SECTION}.{key} must be a list of numbers, got {values!r}")
         try:
             return cls(below_confidence=float(section.get("below_confidence", 0.0)),
                        angles_deg=tuple(float(a) for a in angles),
+                       scales=tuple(float(s) for s in scales),
                        min_fit_gain=float(section.get("min_fit_gain", 0.0)),
                        fit_radius=float(section.get("fit_radius", 1.0)),
                        hypotheses=_integer(section.get("hypotheses", 1), "hypotheses"))
@@ -109,6 +125,12 @@ class HeadingSearch:
     def wanted(self, confidence: float | None) -> bool:
         """Whether an estimate of this confidence (None: the estimate failed) triggers the search."""
         return self.enabled and (confidence is None or confidence < self.below_confidence)
+
+    def views(self) -> list[tuple[float, float]]:
+        """The (input scale, heading in degrees) pairs the network is run at besides the first, (1, 0): the turns
+        at scale 1 first, then every heading, 0 included, at each other scale."""
+        headings = (0.0,) + self.angles_deg
+        return [(1.0, a) for a in self.angles_deg] + [(s, a) for s in self.scales for a in headings]
 
 
 def yaw_rotation(angle_deg: float) -> np.ndarray:

@@ -79,8 +79,9 @@ class RegistrationResult:
     registrar could not produce a trustworthy estimate; ``reason`` then says why and the transform is identity
     (never NaN). ``inlier_mask`` flags the correspondences consistent with the final transform.
     ``source_heading_deg`` is the turn about z the network saw the source at: 0 unless FLAT's heading search
-    replaced the estimate (:mod:`flat_ros.registration.heading_search`); the transform is always of the clouds as
-    given.
+    replaced the estimate (:mod:`flat_ros.registration.heading_search`), and ``input_scale`` the scale both clouds
+    were shown to the network at (1 unless the search kept a scaled view); the transform is always of the clouds
+    as given.
     """
 
     T_target_source: np.ndarray
@@ -100,6 +101,7 @@ class RegistrationResult:
     num_target_points: int = 0
     warnings: list[str] = field(default_factory=list)
     source_heading_deg: float = 0.0
+    input_scale: float = 1.0
 
     @property
     def inliers(self) -> int:
@@ -151,6 +153,7 @@ class RegistrationResult:
             "num_target_points": self.num_target_points,
             "warnings": list(self.warnings),
             "source_heading_deg": self.source_heading_deg,
+            "input_scale": self.input_scale,
         }
         if self.T_learned is not None:
             out["T_learned"] = np.asarray(self.T_learned, dtype=float).tolist()
