@@ -87,6 +87,7 @@ loss:
 heading_search:                    # a doubtful estimate is retried with the source turned about z (level LiDAR, z up)
   below_confidence: 0.03           # retry when the confidence is below this or the estimate failed (0: never)
   angles_deg: [90, 180, 270]       # turns tried (180: loops closed driving the other way)
-  min_fit_gain: 0.02               # a candidate replaces the estimate only if its fit is higher by this much
+  min_fit_gain: 0.01               # a candidate replaces the estimate only if its fit is higher by this much
   fit_radius: 0.3                  # fit: share of source points this close to the target (m; 1.0 prefers flipped streets)
   hypotheses: 3                    # RANSAC hypotheses per heading (sequential: each on the matches the others leave)
+  scales: [1.15]                   # input scales tried besides 1, every heading at each (trained with scales 0.8-1.2)

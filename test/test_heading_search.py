@@ -1,6 +1,6 @@
-"""Heading search: its settings, the turned pyramid, the fit score, and the shipped outdoor registrar on a simulator
-pair taken across a turn (selection seed 600 002, never trained on), which it misses at the pair's own heading and
-registers with the source turned by 90 degrees."""
+"""Heading search: its settings, the turned and scaled pyramids, the fit score, and the shipped outdoor registrar on
+simulator pairs it registers only with the search (a turn, a loop closed the other way, a slide along a street, a
+corner seen at a finer scale), none of them trained on."""
 from __future__ import annotations
 
 import math
@@ -191,3 +191,19 @@ def test_a_slide_along_a_street_is_corrected_by_a_further_hypothesis():
     assert registered(pair, three), three.warnings
     assert three.source_heading_deg == 0.0
     assert any("RANSAC hypothesis 2 with the source at its own heading" in w for w in three.warnings)
+
+
+def test_a_corner_is_registered_by_the_finer_view():
+    """Test pair 1 300 084, across a 90-degree corner: at scale 1 every heading's best estimate is 90 degrees off and
+    fits nearly as well as the truth; both clouds voxelised 1.15 times finer, with the source turned by 270
+    degrees, give the truth, which fits best."""
+    pair = simulate_pair("outdoor", 1300084, (0.1, 0.95), separation_range_m=(10, 15))
+    no_scales = FlatRegistrar("outdoor", overrides={"heading_search": {"scales": []}})
+    unscaled = no_scales.register(pair.source, pair.target)
+    scaled = FlatRegistrar("outdoor").register(pair.source, pair.target)
+    assert not registered(pair, unscaled) and unscaled.input_scale == 1.0
+    assert registered(pair, scaled), scaled.warnings
+    assert scaled.input_scale == 1.15 and scaled.source_heading_deg == 270.0
+    assert any("both clouds scaled by 1.15" in w for w in scaled.warnings)
+    assert scaled.to_dict()["input_scale"] == 1.15
+    assert assess(scaled, QualityThresholds()).as_dict()["input_scale"] == 1.15

@@ -6,7 +6,8 @@
 #
 #   tools/evaluate_weights.sh indoor|outdoor [WEIGHTS] [OUT_DIR] [REFINE]
 #
-# outdoor sets: "kitti" (the KITTI protocol: scans 10-15 m apart, 96 pairs, seeds 1 300 000+) and "wide"
+# outdoor sets: "kitti" (the KITTI protocol: scans 10-15 m apart, 96 pairs, seeds 1 300 000+), "kitti_b" (the
+# same protocol, seeds 1 400 000+: first scored after the thirteenth session's search design was fixed) and "wide"
 # (10-60 m apart, overlap 10-90 %, 24 pairs, seeds 1 200 000+, much harder than KITTI).
 # indoor sets: "match" (overlap 30-90 %, 96 pairs, seeds 1 000 000+) and "lomatch" (10-30 %, 96 pairs, seeds
 # 1 100 000+). The sets the targets are read on hold 96 pairs, so that one failure moves the recall by 1 %.
@@ -39,8 +40,10 @@ case "$preset" in
     outdoor)
         simulate kitti --kind outdoor --pairs 96 --seed 1300000 --min-separation 10 --max-separation 15 \
             --overlap 0.1 0.95
+        simulate kitti_b --kind outdoor --pairs 96 --seed 1400000 --min-separation 10 --max-separation 15 \
+            --overlap 0.1 0.95
         simulate wide --kind outdoor --pairs 24 --seed 1200000 --min-separation 10
-        sets=(kitti wide) ;;
+        sets=(kitti kitti_b wide) ;;
     indoor)
         simulate match --kind indoor --pairs 96 --seed 1000000 --overlap 0.3 0.9
         simulate lomatch --kind indoor --pairs 96 --seed 1100000 --overlap 0.1 0.3

@@ -90,7 +90,8 @@ SPECS: tuple[ParamSpec, ...] = (
           low=0, high=100_000),
     _spec("estimator", "", "estimation", "Transform estimator (flat); empty: the preset's.", choices=ESTIMATORS),
     _spec("heading_search_below_confidence", -1.0, "estimation", "Below this confidence, weigh the source turned "
-          "about z and further RANSAC hypotheses (flat; outdoor presets 0.03); 0: off, -1: the preset's.",
+          "about z, a finer view and further RANSAC hypotheses (flat; outdoor presets 0.03); 0: off, -1: the "
+          "preset's.",
           low=-1.0, high=1.0),
     # input admission
     _spec("min_points", 50, "input", "Clouds with fewer finite points are dropped (too_few_points).", live=True,
