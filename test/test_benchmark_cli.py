@@ -17,7 +17,7 @@ from flat_ros.geometry.transforms import apply_transform, axis_angle_to_matrix, 
 from flat_ros.registration.result import Correspondences, RegistrationResult
 
 KEYS = {"id", "method", "T_target_source", "seconds", "rre", "rte", "rmse", "success", "inlier_ratio", "fitness",
-        "fitness_gt", "ambiguous", "source_heading_deg"}
+        "fitness_gt", "ambiguous", "source_heading_deg", "input_scale"}
 
 
 def _terrain_mesh(rng: np.random.Generator, size: float = 3.0, cells: int = 60) -> o3d.geometry.TriangleMesh:
