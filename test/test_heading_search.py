@@ -15,6 +15,7 @@ from flat_ros.evaluation.metrics import protocol_for_category, registration_rmse
 from flat_ros.geometry.preprocess import preprocess_cloud
 from flat_ros.geometry.pyramid import build_pyramid
 from flat_ros.quality import QualityThresholds, assess
+from flat_ros.registration import flat_registrar
 from flat_ros.registration.flat_registrar import FlatRegistrar
 from flat_ros.registration.heading_search import FitScorer, HeadingSearch, rotated_pyramid, yaw_rotation
 
@@ -133,6 +134,19 @@ def test_a_pair_across_a_turn_is_registered_by_the_search(turn_pair):
     assert any(w.startswith("heading search: RANSAC hypothesis") and "source turned" in w for w in searched.warnings)
     assert searched.timings["heading_search"] > 0.0
     assert assess(searched, QualityThresholds()).as_dict()["source_heading_deg"] == searched.source_heading_deg
+
+
+def test_a_scale_whose_clouds_are_too_large_is_skipped_and_said(turn_pair, monkeypatch):
+    """With the superpoint limit just above the pair's at scale 1, the finer view cannot be prepared: the search
+    goes on without it, registers the pair by a turn, and the result says the scale was skipped."""
+    registrar = FlatRegistrar("outdoor")
+    coarsest = max(registrar.cloud_pyramid(cloud, name, [])[1].points[-1].shape[0]
+                   for cloud, name in ((turn_pair.source, "source"), (turn_pair.target, "target")))
+    monkeypatch.setattr(flat_registrar, "MAX_SUPERPOINTS", coarsest)
+    result = registrar.register(turn_pair.source, turn_pair.target)
+    assert registered(turn_pair, result), result.warnings
+    assert result.input_scale == 1.0 and result.source_heading_deg in (90.0, 270.0)
+    assert any(w.startswith("heading search: scale 1.15 skipped") and "superpoints" in w for w in result.warnings)
 
 
 def test_a_confident_pair_is_not_searched():

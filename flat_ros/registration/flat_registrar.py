@@ -238,11 +238,11 @@ class FlatRegistrar:
                          confidence, patch, hypothesis, scale)
 
     def _candidates(self, first: _Estimate, src: np.ndarray, tgt: np.ndarray, pyr_src: Pyramid, pyr_tgt: Pyramid,
-                    timer: StageTimer) -> Iterator[_Estimate]:
+                    timer: StageTimer, notes: list[str]) -> Iterator[_Estimate]:
         """What the heading search weighs against the first estimate: the further RANSAC hypotheses of its
         matches, then up to ``hypotheses`` of each other view's (turned source, scaled clouds). None starts from
         the initial guess: the first estimate already did when its learned estimate failed. A scale whose clouds
-        cannot be prepared (too many superpoints) is skipped with a warning on the first estimate."""
+        cannot be prepared (too many superpoints) is skipped, and ``notes`` says so."""
         count = self.heading_search.hypotheses
         cfg = self.cfg["estimation"]
         if not first.failure and first.inlier_mask.any():
@@ -259,7 +259,7 @@ class FlatRegistrar:
                                                            (tgt, "target", [], scale))
                 except InvalidCloudError as error:
                     pyramids[scale] = None
-                    first.warnings.append(f"heading search: scale {scale:g} skipped: {error}")
+                    notes.append(f"heading search: scale {scale:g} skipped: {error}")
             if pyramids[scale] is None:
                 continue
             corr, patch = self._matches(*pyramids[scale], timer, angle, scale)
@@ -277,7 +277,8 @@ class FlatRegistrar:
             scorer = FitScorer(pyr_src.points[0].cpu().numpy(), pyr_tgt.points[0].cpu().numpy(), search.fit_radius)
             first_fit = None if first.failure else scorer.fit(first.T_final)
         best, best_fit = None, -1.0
-        for candidate in self._candidates(first, src, tgt, pyr_src, pyr_tgt, timer):
+        notes: list[str] = []
+        for candidate in self._candidates(first, src, tgt, pyr_src, pyr_tgt, timer, notes):
             if candidate.failure:
                 continue
             with timer.stage("heading_search"):
@@ -285,6 +286,7 @@ class FlatRegistrar:
             if fit > best_fit:
                 best, best_fit = candidate, fit
         if best is None or (first_fit is not None and best_fit <= first_fit + search.min_fit_gain):
+            first.warnings += notes
             return first
         straight = "failed" if first_fit is None else (f"confidence {first.confidence:.4f}, fit {first_fit:.3f}")
         which = (f"the source turned {best.heading_deg:g} deg about z" if best.heading_deg
@@ -294,6 +296,7 @@ class FlatRegistrar:
         best.warnings.insert(0, f"heading search: RANSAC hypothesis {best.hypothesis + 1} with {which} fits "
                                 f"{best_fit:.3f} of it within {search.fit_radius:g} m; the first estimate "
                                 f"({straight}) is replaced")
+        best.warnings += notes
         return best
 
     def register(self, source: np.ndarray, target: np.ndarray,

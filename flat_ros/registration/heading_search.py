@@ -48,7 +48,8 @@ from flat_ros.geometry.transforms import apply_transform
 SECTION = "heading_search"
 #: Most RANSAC hypotheses per heading (each costs a RANSAC and an ICP).
 MAX_HYPOTHESES = 10
-#: Range of the input scales tried: the outdoor network is trained with scale augmentation 0.8-1.2 (the paper's).
+#: Input scales allowed: beyond them the network would see a grid far from any it is trained on (the outdoor
+#: training's scale augmentation, the paper's, spans 0.8-1.2).
 MIN_SCALE, MAX_SCALE = 0.5, 2.0
 
 
@@ -82,7 +83,7 @@ class HeadingSearch:
         if self.below_confidence > 0.0 and not (self.angles_deg or self.scales):
             raise ValueError(f"{SECTION}.below_confidence is {self.below_confidence} but angles_deg and scales are "
                              "empty: give the turns or scales to try (outdoor presets: angles_deg [90, 180, 270], "
-                             "scales [0.85, 1.15]) or set below_confidence to 0")
+                             "scales [1.15]) or set below_confidence to 0")
         if not 0.0 <= self.min_fit_gain < 1.0:
             raise ValueError(f"{SECTION}.min_fit_gain must be in [0, 1), got {self.min_fit_gain}")
         if not 1 <= self.hypotheses <= MAX_HYPOTHESES:
