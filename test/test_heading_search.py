@@ -137,7 +137,7 @@ def test_a_pair_across_a_turn_is_registered_by_the_search(turn_pair):
 
 
 def test_a_scale_whose_clouds_are_too_large_is_skipped_and_said(turn_pair, monkeypatch):
-    """With the superpoint limit just above the pair's at scale 1, the finer view cannot be prepared: the search
+    """With the superpoint limit at the pair's count at scale 1, the finer view cannot be prepared: the search
     goes on without it, registers the pair by a turn, and the result says the scale was skipped."""
     registrar = FlatRegistrar("outdoor")
     coarsest = max(registrar.cloud_pyramid(cloud, name, [])[1].points[-1].shape[0]
