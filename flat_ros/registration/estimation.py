@@ -10,7 +10,7 @@ import numpy as np
 
 from flat_ros.registration.lgr import local_to_global
 from flat_ros.registration.ransac import ransac_correspondences, seeded_ransac_correspondences
-from flat_ros.registration.result import Correspondences
+from flat_ros.registration.result import Correspondences, consensus_of
 
 ESTIMATORS = ("lgr", "ransac", "seeded_ransac")
 
@@ -85,8 +85,9 @@ def sequential_estimates(corr: Correspondences, patch_index: np.ndarray, cfg: di
         estimate = estimate_transform(subset, np.asarray(patch_index)[keep], cfg, seed=seed)
         if estimate is None:
             break
+        residual = corr.residuals(estimate[0])
         if not keep.all():
-            estimate = (estimate[0], *corr.consensus(estimate[0], float(cfg["ransac_distance"])))
+            estimate = (estimate[0], *consensus_of(residual, float(cfg["ransac_distance"])))
         estimates.append(estimate)
-        keep &= corr.residuals(estimate[0]) >= reach
+        keep &= residual >= reach
     return estimates

@@ -33,10 +33,15 @@ class Correspondences:
 
     def consensus(self, T: np.ndarray, distance: float) -> tuple[np.ndarray, float]:
         """The matches T maps within ``distance`` (a mask) and their RMS residual (inf when there are none)."""
-        residual = self.residuals(T)
-        inliers = residual < distance
-        rmse = float(np.sqrt(np.mean(residual[inliers] ** 2))) if inliers.any() else float("inf")
-        return inliers, rmse
+        return consensus_of(self.residuals(T), distance)
+
+
+def consensus_of(residual: np.ndarray, distance: float) -> tuple[np.ndarray, float]:
+    """The residuals below ``distance`` (a mask) and their RMS (inf when there are none), for callers that need
+    the residuals themselves too."""
+    inliers = residual < distance
+    rmse = float(np.sqrt(np.mean(residual[inliers] ** 2))) if inliers.any() else float("inf")
+    return inliers, rmse
 
 
 @dataclass
