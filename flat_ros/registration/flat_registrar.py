@@ -162,7 +162,8 @@ class FlatRegistrar:
         """The pyramid of a cleaned cloud as the network sees it scaled by ``scale``: voxelised at the preset's
         voxel over ``scale``, then scaled, so that its points lie a voxel apart as at scale 1 (InvalidCloudError
         when too few points or too many superpoints remain)."""
-        pyramid = self._pyramid(self._prepare(cloud, name, warnings, scale) * np.float32(scale))
+        prepared = self._prepare(cloud, name, warnings, scale)
+        pyramid = self._pyramid(prepared if scale == 1.0 else prepared * np.float32(scale))
         _check_superpoints(pyramid, name)
         return pyramid
 
