@@ -276,9 +276,30 @@ def test_augmentation_rotation_stays_within_its_limit():
     assert largest[180.0] > 90.0      # the paper's full rotation does reach large angles
 
 
+def test_outdoor_yaw_augmentation_turns_about_z_and_tilts_a_little():
+    source, target, T = _pair_arrays(seed=8)
+    R = T[:3, :3]
+    augment = augmentation_for("outdoor", max_yaw_deg=180.0, max_tilt_deg=3.0)
+    yaws = []
+    for k in range(60):
+        new_source, new_target, new_T = augment(source, target, T, np.random.default_rng(k))
+        assert _max_residual(new_source, new_target, new_T) < 0.02      # exact up to the 5 mm noise
+        # The turn Q of one cloud: R' = Q R (target turned) or R' = R Q^T (source turned). Q keeps z within 3 deg.
+        candidates = [new_T[:3, :3] @ R.T, (R.T @ new_T[:3, :3]).T]
+        Q = max(candidates, key=lambda M: M[2, 2])
+        assert np.degrees(np.arccos(np.clip(Q[2, 2], -1.0, 1.0))) <= 3.0 + 1e-6
+        yaws.append(abs(np.degrees(np.arctan2(Q[1, 0], Q[0, 0]))))
+    assert max(yaws) > 120.0 and min(yaws) < 30.0    # headings spread over the whole circle
+    assert augmentation_for("outdoor") == OUTDOOR_AUGMENTATION     # off unless asked for
+    with pytest.raises(ValueError, match="outdoor"):
+        augmentation_for("indoor", max_yaw_deg=90.0)
+
+
 def test_augmentation_rejects_bad_settings():
     with pytest.raises(ValueError, match="max_rotation_deg"):
         Augmentation(rotate_one=True, max_rotation_deg=200.0)
+    with pytest.raises(ValueError, match="max_yaw_deg"):
+        Augmentation(max_yaw_deg=-5.0)
     with pytest.raises(ValueError, match="scale_range"):
         Augmentation(scale_range=(1.2, 0.8))
     with pytest.raises(ValueError, match="noise_amplitude"):

@@ -37,12 +37,14 @@ class PreparedPairs(Dataset):
     ``seed`` and the index) as GeoTransformer does, so augmentation acts on the points the network sees."""
 
     def __init__(self, raw: Callable[[int], RawPair], length: int, cfg: dict[str, Any], kind: str, augment: bool,
-                 seed: int, max_rotation_deg: float = 180.0) -> None:
+                 seed: int, max_rotation_deg: float = 180.0, max_yaw_deg: float = 0.0,
+                 max_tilt_deg: float = 0.0) -> None:
         self.raw = raw
         self.length = int(length)
         self.cfg = cfg
         self.kind = kind
-        self.augmentation = augmentation_for(kind, max_rotation_deg) if augment else None
+        self.augmentation = (augmentation_for(kind, max_rotation_deg, max_yaw_deg, max_tilt_deg) if augment
+                             else None)
         self.seed = int(seed)
 
     def __len__(self) -> int:
@@ -135,7 +137,9 @@ def build_pair_dataset(cfg: dict[str, Any], train_cfg: dict[str, Any], split: st
         length = steps * 64 if train else min(len(dataset), int(data["val_pairs"]))
     return PreparedPairs(raw, length, cfg, kind, augment=train and bool(data.get("augment", True)),
                          seed=int(train_cfg["seed"]),
-                         max_rotation_deg=float(data.get("augment_max_rotation_deg", 180.0)))
+                         max_rotation_deg=float(data.get("augment_max_rotation_deg", 180.0)),
+                         max_yaw_deg=float(data.get("augment_yaw_deg", 0.0)),
+                         max_tilt_deg=float(data.get("augment_tilt_deg", 0.0)))
 
 
 def to_device(sample: dict[str, Any], device: torch.device) -> dict[str, Any]:
