@@ -14,6 +14,14 @@ when it is published. The probe records every ~/pose; the figures come from the 
   same process (the node's overhead: conversion, pairing, queueing, publishing, DDS).
 
 Run: ``.venv/bin/python benchmarks/bench_node.py [--pairs 500] [--rate 2] [--points 4000] [--voxel 0.25]``
+
+Real-size mode (``--real-size [--duration 600] [--rate 1] [--real-points 120000] [--reliability best_effort]``):
+the node as shipped, in its own process (console entry point, ``mode:=pair``, ``preset:=outdoor``, FLAT, the
+entry point's Fast DDS profile), fed by this process with Fast DDS's defaults (as a LiDAR driver) with simulated
+HDL-64E pairs densified to about 120 000 points, x y z intensity (1.9 MB a cloud), for ``--duration`` seconds:
+processed, dropped by reason, samples lost in transport, latency source stamp -> pose (median, p95), accuracy, and
+the node process's memory (its /diagnostics) after the warm-up and at the end. The baseline of the ratio is the
+publishing period: latency / period says whether the node keeps up.
 """
 from __future__ import annotations
 
@@ -39,6 +47,7 @@ from flat_ros.ros.messages import matrix_from_pose, status_values, to_ns, to_tim
 from flat_ros.ros.node import process_memory_mb  # noqa: E402
 
 WARMUP_PAIRS = 20
+REAL_SIZE_VARIANTS = 3
 RSS_EVERY = 100
 VARIANTS = 8
 
@@ -142,15 +151,98 @@ def run(args: argparse.Namespace) -> int:
     return 0 if values.get("balanced") == "True" else 1
 
 
+def make_real_size_pairs(points: int) -> list[tuple[object, object, np.ndarray]]:
+    """``REAL_SIZE_VARIANTS`` (source message, target message, ground truth) of simulated HDL-64E pairs."""
+    from shipped_node import densified, xyzi_cloud
+
+    from flat_ros.data.simulator import simulate_pair
+
+    pairs = []
+    for seed in range(REAL_SIZE_VARIANTS):
+        pair = simulate_pair("outdoor", seed, (0.5, 0.9), separation_range_m=(2.0, 10.0), sensor="hdl64e")
+        pairs.append((xyzi_cloud(densified(pair.source.astype(np.float64), points, 2 * seed), "lidar", 0),
+                      xyzi_cloud(densified(pair.target.astype(np.float64), points, 2 * seed + 1), "lidar", 0),
+                      pair.T_target_source))
+    return pairs
+
+
+def run_real_size(args: argparse.Namespace) -> int:
+    from shipped_node import ShippedNode
+
+    pairs = make_real_size_pairs(args.real_points)
+    node = ShippedNode(domain_id=args.domain)
+    memory: dict[str, tuple[float, float]] = {}
+    truths: dict[int, np.ndarray] = {}
+    count = int(round(args.duration * args.rate))
+    try:
+        publishers = {role: node.publisher(role, args.reliability) for role in ("target", "source")}
+        period = 1.0 / args.rate
+        start = time.perf_counter()
+        for k in range(count):
+            if k == WARMUP_PAIRS and node.resources:
+                memory["warm-up"] = (float(node.resources["rss_mb"]), float(node.resources["rss_anon_mb"]))
+            source, target, truth = pairs[k % len(pairs)]
+            stamp_ns = time.time_ns()
+            source.header.stamp = target.header.stamp = to_time(stamp_ns)
+            truths[stamp_ns] = truth
+            publishers["target"].publish(target)
+            publishers["source"].publish(source)
+            node.spin_until(lambda: False, max(0.0, start + (k + 1) * period - time.perf_counter()))
+        publish_s = time.perf_counter() - start
+        node.spin_until(lambda: node.pipeline.get("queued_jobs") == "0" and node.pipeline.get("source_pending") == "0"
+                        and node.pipeline.get("target_pending") == "0", 120.0)
+        node.spin_until(lambda: False, 2.0)
+        memory["end"] = (float(node.resources["rss_mb"]), float(node.resources["rss_anon_mb"]))
+        memory["start"] = (float(node.resources["rss_start_mb"]), float(node.resources["rss_anon_start_mb"]))
+        values, verdicts = dict(node.pipeline), dict(node.verdicts)
+        poses, arrivals = dict(node.poses), dict(node.pose_arrivals_ns)
+    finally:
+        node.close()
+
+    latencies = [(arrivals[stamp] - stamp) * 1e-9 for stamp in poses]
+    errors = [(rotation_error_deg(T[:3, :3], truths[s][:3, :3]), translation_error(T[:3, 3], truths[s][:3, 3]))
+              for s, T in poses.items()]
+    dropped = {k: int(v) for k, v in values.items() if "_dropped_" in k}
+    print(f"real-size node benchmark: {count} pairs at {args.rate:g} Hz ({publish_s:.0f} s), FLAT preset outdoor, "
+          f"{args.real_points} points x y z intensity ({len(pairs[0][0].data) / 1e6:.2f} MB a cloud), "
+          f"{args.reliability} publisher in another process, node from its entry point")
+    print(f"  inputs received: {values.get('source_received')} sources, {values.get('target_received')} targets; "
+          f"lost in transport: {values.get('source_lost_samples')} / {values.get('target_lost_samples')}; "
+          f"capped: {values.get('capped_inputs')}; pipeline balanced: {values.get('balanced')}")
+    print(f"  processed (verdicts): {len(verdicts)}; registered: {values.get('source_registered')}; "
+          f"accepted poses: {len(poses)}; dropped by reason: {dropped or 'none'}")
+    if latencies:
+        median_latency = statistics.median(latencies)
+        accurate = sum(r < 5.0 and t < 0.5 for r, t in errors)
+        print(f"  latency source stamp -> pose: median {median_latency * 1e3:.0f} ms, p95 "
+              f"{percentile(latencies, 95) * 1e3:.0f} ms, max {max(latencies) * 1e3:.0f} ms; latency / publishing "
+              f"period = {median_latency * args.rate:.2f}")
+        print(f"  accuracy: {accurate}/{len(poses)} poses within 5 deg / 0.5 m")
+    for label, index in (("resident", 0), ("anonymous resident", 1)):
+        first, last = memory.get("warm-up", memory["start"])[index], memory["end"][index]
+        print(f"  node {label} memory: {memory['start'][index]:.0f} MiB at start, {first:.0f} MiB after "
+              f"{WARMUP_PAIRS} pairs, {last:.0f} MiB at the end ({(last / first - 1) * 100:+.1f} %)")
+    return 0 if values.get("balanced") == "True" else 1
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--pairs", type=int, default=500, help="pairs to publish (default 500)")
-    parser.add_argument("--rate", type=float, default=2.0, help="pairs per second (default 2)")
+    parser.add_argument("--rate", type=float, default=None, help="pairs per second (default 2; real size 1)")
     parser.add_argument("--points", type=int, default=4000, help="points per cloud (default 4000)")
     parser.add_argument("--voxel", type=float, default=0.25, help="fpfh_ransac voxel size in m (default 0.25)")
     parser.add_argument("--queue-size", type=int, default=5, help="node queue_size (default 5)")
     parser.add_argument("--domain", type=int, default=101, help="ROS domain id (default 101; tests use 1-100)")
+    parser.add_argument("--real-size", action="store_true", help="FLAT outdoor, node in its own process, "
+                        "real-size clouds (the options below)")
+    parser.add_argument("--duration", type=float, default=600.0, help="real size: seconds of publishing (600)")
+    parser.add_argument("--real-points", type=int, default=120_000, help="real size: points a cloud (120000)")
+    parser.add_argument("--reliability", choices=("best_effort", "reliable"), default="best_effort",
+                        help="real size: the publisher's reliability (best_effort, as sensor drivers)")
     args = parser.parse_args()
+    args.rate = args.rate if args.rate is not None else (1.0 if args.real_size else 2.0)
+    if args.real_size:
+        return run_real_size(args)
     if args.pairs <= WARMUP_PAIRS or args.rate <= 0:
         parser.error(f"--pairs must exceed {WARMUP_PAIRS} and --rate must be positive")
     return run(args)

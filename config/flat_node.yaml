@@ -4,7 +4,7 @@
 /**:
   ros__parameters:
     # model
-    method: flat                  # flat | fpfh_ransac
+    method: flat                  # flat | fpfh_ransac | kiss_matcher | icp
     preset: indoor                # indoor | outdoor | path to a preset YAML
     weights: ''                   # '' = the preset's shipped weights
     device: auto                  # auto | cpu | cuda | cuda:N
@@ -19,9 +19,11 @@
     max_correspondences: 0
     estimator: ''                 # '' | lgr | ransac
     heading_search_below_confidence: -1.0   # -1 = the preset's (outdoor 0.03), 0 = off
+    time_budget_s: -1.0           # s per pair, search included; -1 = the preset's, 0 = the first estimate
     # input admission (live)
     min_points: 50
     max_input_points: 200000      # 0 = no cap
+    input_silence_timeout: 10.0   # s: warn when a matched input stays silent (lost in transport); 0 = off
     # pairing
     mode: pair                    # pair | latest_target | sequential
     sync_tolerance: 0.05          # s (live)
@@ -30,6 +32,7 @@
     keyframe_angle_deg: 10.0      # deg (live)
     keyframe_count: 10            # scans (live)
     # acceptance thresholds (live; 0 on a maximum = off)
+    min_p_correct: -1.0           # default gate on the calibrated p_correct; -1 = the preset's, 0 = off
     min_inliers: 10
     min_inlier_ratio: 0.0
     max_rmse: 0.0                 # m
@@ -47,6 +50,7 @@
     publish_rejected: false       # live
     max_marker_lines: 500         # live
     diagnostics_period: 1.0       # s, ROS time
+    # Fast DDS: the entry point applies config/fastdds.xml unless FASTRTPS_DEFAULT_PROFILES_FILE is set (docs/dds.md).
     # QoS: inputs default to sensor data (best effort, volatile, depth 5). Override per topic, e.g. for bags
     # replayed reliably or a transient-local submap publisher:
     # qos_overrides:

@@ -78,6 +78,7 @@ refinement:
   kiss_convergence_criterion: 0.0001   # KISS-ICP stops when the pose update is smaller
   max_correspondence_distance: 0.1
   voxel_size: 0.05
+  max_points: 50000                # cap per cloud after the refinement's voxels (seeded subset): bounds ICP's time
 loss:
   positive_radius: 0.0375          # r_p
   negative_radius: 0.1             # r_n
@@ -87,3 +88,10 @@ loss:
   overlap_weight: 1.0              # weight of the overlap-score BCE (our addition; the paper is silent)
 heading_search:                    # off: RGB-D fragments share no up axis to turn about (see outdoor.yaml)
   below_confidence: 0.0
+baselines:                         # classical methods of --method and --baselines (flat-ros benchmark)
+  fpfh_ransac:
+    voxel_size: 0.05
+  kiss_matcher:
+    voxel_size: 0.05
+time_budget_s: 1.5                 # seconds per pair, heading search included: no candidate is added once spent (null: no limit)
+min_p_correct: null                 # default gate: accept when p_correct >= this (null: the value stored with the calibration)

@@ -77,6 +77,7 @@ refinement:
   kiss_convergence_criterion: 0.0001   # KISS-ICP stops when the pose update is smaller
   max_correspondence_distance: 1.0
   voxel_size: 0.5
+  max_points: 50000                # cap per cloud after the refinement's voxels (seeded subset): bounds ICP's time
 loss:
   positive_radius: 0.21             # r_p
   negative_radius: 0.75             # r_n
@@ -91,3 +92,10 @@ heading_search:                    # a doubtful estimate is retried with the sou
   fit_radius: 0.3                  # fit: share of source points this close to the target (m; 1.0 prefers flipped streets)
   hypotheses: 3                    # RANSAC hypotheses per heading (sequential: each on the matches the others leave)
   scales: [1.15]                   # input scales tried besides 1, every heading at each (trained with scales 0.8-1.2)
+baselines:                         # classical methods of --method and --baselines (flat-ros benchmark)
+  fpfh_ransac:
+    voxel_size: 0.5
+  kiss_matcher:
+    voxel_size: 0.3                # the KISS-Matcher authors' setting for LiDAR scans
+time_budget_s: 4.5                 # seconds per pair, heading search included: no candidate is added once spent (null: no limit)
+min_p_correct: null                 # default gate: accept when p_correct >= this (null: the value stored with the calibration)

@@ -15,8 +15,8 @@ from flat_ros.registration.result import COVARIANCE_CAP, COVARIANCE_FLOOR, Regis
 from flat_ros.registration.validation import degeneracy
 
 #: Names of the checks, in the order they are evaluated (also the keys of the rejection counters).
-CHECKS = ("registration_failed", "min_inliers", "min_inlier_ratio", "max_rmse", "min_confidence", "min_fitness",
-          "max_icp_translation", "max_icp_rotation", "degenerate")
+CHECKS = ("registration_failed", "min_p_correct", "min_inliers", "min_inlier_ratio", "max_rmse", "min_confidence",
+          "min_fitness", "max_icp_translation", "max_icp_rotation", "degenerate")
 
 
 @dataclass(frozen=True)
@@ -25,7 +25,10 @@ class QualityThresholds:
 
     ``min_fitness``, ``max_icp_translation`` and ``max_icp_rotation_deg`` only apply when the result was refined.
     ``reject_degenerate`` refuses results whose inlier correspondences are collinear or coincide, which leave a
-    rotation unobserved whatever the inlier count says.
+    rotation unobserved whatever the inlier count says. ``min_p_correct`` is the default gate on the calibrated
+    probability that the answer is right (:mod:`flat_ros.registration.calibration`): None takes the gate the
+    result carries (its registrar's preset and calibration), 0 switches it off; a result without a p_correct (no
+    calibration for its weights) is not held by it.
     """
 
     min_inliers: int = 10
@@ -36,8 +39,12 @@ class QualityThresholds:
     max_icp_translation: float = float("inf")
     max_icp_rotation_deg: float = float("inf")
     reject_degenerate: bool = True
+    min_p_correct: float | None = None
 
     def __post_init__(self) -> None:
+        if self.min_p_correct is not None and not 0.0 <= self.min_p_correct <= 1.0:
+            raise ValueError(f"min_p_correct must lie in [0, 1] (None: the result's default gate), got "
+                             f"{self.min_p_correct}")
         if self.min_inliers < 0:
             raise ValueError(f"min_inliers must be >= 0, got {self.min_inliers}")
         for name in ("min_inlier_ratio", "min_confidence", "min_fitness"):
@@ -65,6 +72,8 @@ class QualityReport:
     icp_translation: float
     icp_rotation_deg: float
     degeneracy: str
+    p_correct: float = -1.0           # calibrated probability that the answer is right (-1: no calibration)
+    min_p_correct: float = 0.0        # the gate it was held to (0: none)
     source_heading_deg: float = 0.0   # the heading search's turn of the source (0: the estimate at its own heading)
     input_scale: float = 1.0          # the heading search's scale of both clouds (1: as given)
 
@@ -92,11 +101,14 @@ def assess(result: RegistrationResult, thresholds: QualityThresholds) -> Quality
     icp_t = float(refinement.translation_change) if refinement is not None else 0.0
     icp_r = float(refinement.rotation_change_deg) if refinement is not None else 0.0
     degenerate = inlier_degeneracy(result) if result.success else ""
+    gate = thresholds.min_p_correct if thresholds.min_p_correct is not None else (result.min_p_correct or 0.0)
     failures: list[tuple[str, str]] = []
     if not result.success:
         failures.append(("registration_failed", result.reason or "registration failed"))
     else:
         t = thresholds
+        if result.p_correct is not None and gate > 0 and result.p_correct < gate:
+            failures.append(("min_p_correct", f"p_correct {result.p_correct:.3f} < {gate:.3f}"))
         if result.inliers < t.min_inliers:
             failures.append(("min_inliers", f"{result.inliers} inliers < {t.min_inliers}"))
         if result.inlier_ratio < t.min_inlier_ratio:
@@ -121,6 +133,8 @@ def assess(result: RegistrationResult, thresholds: QualityThresholds) -> Quality
                          failed_checks=tuple(name for name, _ in failures), inliers=result.inliers,
                          inlier_ratio=float(result.inlier_ratio), rmse=rmse, confidence=float(result.confidence),
                          fitness=fitness, icp_translation=icp_t, icp_rotation_deg=icp_r, degeneracy=degenerate,
+                         p_correct=-1.0 if result.p_correct is None else float(result.p_correct),
+                         min_p_correct=float(gate),
                          source_heading_deg=float(result.source_heading_deg),
                          input_scale=float(result.input_scale))
 

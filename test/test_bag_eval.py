@@ -13,7 +13,7 @@ from flat_ros.bags.ground_truth import relative_transform
 from flat_ros.bags.reader import BagReader, default_typestore
 from flat_ros.bags.writer import BagWriter
 from flat_ros.cli import main
-from flat_ros.commands.make_bag import BagLayout, write_sequence_bag
+from flat_ros.bags.sequence_bag import BagLayout, write_sequence_bag
 from flat_ros.geometry.transforms import invert_transform, make_transform
 from flat_ros.io.files import save_cloud
 

@@ -13,7 +13,7 @@ import pytest
 
 from flat_ros.bags.reader import BagReader
 from flat_ros.cli import main
-from flat_ros.commands.make_bag import BagLayout, write_sequence_bag
+from flat_ros.bags.sequence_bag import BagLayout, write_sequence_bag
 
 pytestmark = pytest.mark.ros
 

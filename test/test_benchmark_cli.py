@@ -10,8 +10,11 @@ import pytest
 
 from flat_ros.cli import main
 from flat_ros.data.simulator import simulate_pair
-from flat_ros.evaluation.benchmark import PairSpec, RansacSettings, load_pairs, score_result, summary_markdown
-from flat_ros.evaluation.metrics import registration_rmse, rre_deg, rte
+from flat_ros.evaluation.benchmark import (PairRecord, PairSpec, RansacSettings, load_pairs, rotated_cases,
+                                           rotation_bins, score_result, select_category, summary_markdown,
+                                           uniform_rotation)
+from flat_ros.evaluation.metrics import (ROTATION_BINS_DEG, recall_by_bin, registration_rmse, rotation_angle_deg,
+                                         rre_deg, rte, yaw_deg)
 from flat_ros.geometry.overlap import overlap_ratio, overlap_ratios
 from flat_ros.geometry.transforms import apply_transform, axis_angle_to_matrix, invert_transform, make_transform
 from flat_ros.registration.result import Correspondences, RegistrationResult
@@ -79,9 +82,9 @@ def test_benchmark_fpfh_with_baselines_writes_records(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert code == 0
     assert "| fpfh_ransac | 2 |" in printed and "| icp | 2 |" in printed and "### Per category" in printed
-    assert "### Misses" in printed
+    assert "| kiss_matcher | 2 |" in printed and "### Misses" in printed
     records = json.loads(out.read_text())
-    expected = [("large", "fpfh_ransac"), ("large", "icp"), ("small", "fpfh_ransac"), ("small", "icp")]
+    expected = [(pair, method) for pair in ("large", "small") for method in ("fpfh_ransac", "icp", "kiss_matcher")]
     assert sorted((r["id"], r["method"]) for r in records) == expected
     source = {name: np.load(tmp_path / "clouds" / f"{name}_source.npy").astype(float) for name in truth}
     for record in records:
@@ -224,3 +227,120 @@ def test_overlap_under_several_transforms_measures_one_subset() -> None:
     assert overlap_ratio(source, target, np.eye(4), 1e-6, max_points=2000) == pytest.approx(full, abs=0.04)
     with pytest.raises(ValueError, match="max_points"):
         overlap_ratio(source, target, np.eye(4), 0.1, max_points=0)
+
+
+def test_rotation_benchmark_turns_sources_with_their_ground_truth(tmp_path, capsys):
+    """FPFH + RANSAC is rotation invariant: it registers the turned cases of the large-motion pair as it registers
+    the pair as recorded; every case's ground truth maps its turned source onto the target; the PNG is written."""
+    truth = _write_pairs(tmp_path)
+    out = tmp_path / "results.json"
+    assert main(["benchmark", str(tmp_path), "--preset", "indoor", "--method", "fpfh_ransac", "--rotations", "2",
+                 "--rotation-seed", "4", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "2 pairs, 6 cases with 2 rotations each" in printed and "| fpfh_ransac | 6 |" in printed
+    assert "| method | as recorded | 0-30 deg | 30-60 deg | 60-90 deg | 90-120 deg | 120-180 deg |" in printed
+    records = {r["id"]: r for r in json.loads(out.read_text())}
+    assert sorted(records) == sorted(f"{name}{suffix}" for name in truth for suffix in ("", "@rot1", "@rot2"))
+    assert all(records[f"large@rot{k}"]["success"] for k in (1, 2)) and records["large"]["success"]
+    cases = {pair.id: pair for pair in rotated_cases(load_pairs(tmp_path), 2, seed=4)}
+    source = np.load(tmp_path / "clouds" / "large_source.npy").astype(float)
+    target_side = apply_transform(truth["large"], source)
+    for k in (1, 2):
+        case = cases[f"large@rot{k}"]
+        record = records[case.id]
+        assert case.case == record["case"] == k
+        turned = apply_transform(case.source_motion, source)
+        assert np.allclose(apply_transform(case.T_target_source, turned), target_side, atol=1e-6)
+        assert record["gt_rotation_deg"] == pytest.approx(rotation_angle_deg(case.T_target_source))
+    bins = rotation_bins([PairRecord(**{**_record_fields(r), "T_target_source": np.asarray(r["T_target_source"])})
+                          for r in records.values()])["fpfh_ransac"]
+    row = " | ".join(f"{b.successes}/{b.cases} ({100 * b.successes / b.cases:.1f})" if b.cases else "-" for b in bins)
+    assert f"| {row} |" in printed
+    png = tmp_path / "results_rotations.png"
+    assert f"recall against rotation angle: {png}" in printed
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _record_fields(record: dict) -> dict:
+    """The PairRecord constructor arguments of a written record (its derived keys dropped)."""
+    fields = {key: value for key, value in record.items() if key not in ("ambiguous", "sampled")}
+    return {**fields, "warnings": []}
+
+
+def test_uniform_rotations_follow_the_haar_angle_distribution():
+    """Uniform on SO(3), the angle has density (1 - cos a) / pi: mean pi/2 + 2/pi (126.5 deg), and (pi/2 - 1)/pi
+    (18.2 %) of the draws lie below 90 deg; a uniform angle about a uniform axis (mean 90 deg) would fail."""
+    rng = np.random.default_rng(0)
+    angles = np.array([rotation_angle_deg(uniform_rotation(rng)) for _ in range(4000)])
+    assert angles.mean() == pytest.approx(np.degrees(np.pi / 2 + 2 / np.pi), abs=1.5)
+    assert np.mean(angles < 90) == pytest.approx((np.pi / 2 - 1) / np.pi, abs=0.02)
+    assert np.allclose(uniform_rotation(np.random.default_rng(7)), uniform_rotation(np.random.default_rng(7)))
+    with pytest.raises(ValueError, match="--rotations"):
+        rotated_cases([], -1)
+
+
+def _lidar_pair_records(tmp_path: Path) -> list[PairRecord]:
+    """Three LiDAR pairs turned by 10, 45 and 120 deg about z, the last flagged ambiguous in pairs.json; the method
+    returns the ground truth on the first two and the identity on the third."""
+    rng = np.random.default_rng(2)
+    cloud = rng.uniform(-20, 20, size=(3000, 3))
+    np.save(tmp_path / "cloud.npy", cloud.astype(np.float32))
+    entries, estimates = [], {}
+    for yaw, flagged in ((10, False), (45, False), (120, True)):
+        T = make_transform(axis_angle_to_matrix(np.array([0.0, 0.0, np.radians(yaw)])), np.array([3.0, 0.0, 0.0]))
+        entries.append({"id": f"yaw{yaw}", "category": "outdoor-real-test", "source": "cloud.npy",
+                        "target": "cloud.npy", "T_target_source": T.tolist(), "geometrically_ambiguous": flagged,
+                        "overlap": 0.5})
+        estimates[f"yaw{yaw}"] = T if yaw < 100 else np.eye(4)
+    (tmp_path / "pairs.json").write_text(json.dumps(entries))
+    records = []
+    for pair in load_pairs(tmp_path):
+        result = RegistrationResult(T_target_source=estimates[pair.id], correspondences=Correspondences.empty(),
+                                    inlier_mask=np.zeros(0, bool), inlier_rmse=0.0, timings={}, device="cpu",
+                                    method="fpfh_ransac")
+        records.append(score_result(pair, cloud, apply_transform(pair.T_target_source, cloud), result, 1.0))
+    return records
+
+
+def test_pairs_keep_their_extra_fields_and_flags(tmp_path):
+    _lidar_pair_records(tmp_path)
+    pairs = load_pairs(tmp_path)
+    assert [pair.geometrically_ambiguous for pair in pairs] == [False, False, True]
+    assert pairs[0].extras == {"geometrically_ambiguous": False, "overlap": 0.5}
+    assert [pair.id for pair in select_category(pairs, "OUTDOOR")] == ["yaw10", "yaw45", "yaw120"]
+    with pytest.raises(ValueError, match="categories: outdoor-real-test"):
+        select_category(pairs, "indoor")
+
+
+def test_summary_reports_recall_by_yaw_and_without_the_flagged_pairs(tmp_path):
+    records = _lidar_pair_records(tmp_path)
+    assert [round(r.gt_yaw_deg) for r in records] == [10, 45, 120]
+    assert [r.success for r in records] == [True, True, False] and records[2].geometrically_ambiguous
+    table = summary_markdown(records, "lidar")
+    assert "| method | all | 0-30 deg | 30-90 deg | 90-180 deg |" in table
+    assert "| fpfh_ransac | 2/3 (66.7) | 1/1 (100.0) | 1/1 (100.0) | 0/1 (0.0) |" in table
+    assert "| method | all | without flagged | flagged only |" in table
+    assert "| fpfh_ransac | 2/3 (66.7) | 2/2 (100.0) | 0/1 (0.0) |" in table
+    assert "rotation" not in table.split("### Misses")[0]    # no rotation cases: no rotation section
+    assert records[2].to_json()["geometrically_ambiguous"] is True
+
+
+def test_indoor_pairs_get_no_lidar_breakdowns(tmp_path, capsys):
+    _write_pairs(tmp_path)
+    assert main(["benchmark", str(tmp_path), "--method", "fpfh_ransac", "--category", "indoor"]) == 0
+    printed = capsys.readouterr().out
+    assert "| fpfh_ransac | 2 |" in printed
+    assert "### Recall by ground-truth yaw" not in printed and "### Pairs flagged" not in printed
+
+
+def test_recall_by_bin_puts_each_edge_in_the_bin_above_it_and_180_in_the_last():
+    bins = recall_by_bin([0.0, 29.9, 30.0, 90.0, 180.0], [True, False, True, True, False], ROTATION_BINS_DEG)
+    assert [(b.low, b.high, b.cases, b.successes) for b in bins] == [
+        (0.0, 30.0, 2, 1), (30.0, 60.0, 1, 1), (60.0, 90.0, 0, 0), (90.0, 120.0, 1, 1), (120.0, 180.0, 1, 0)]
+    assert bins[0].recall == 0.5 and bins[2].recall is None
+    with pytest.raises(ValueError, match="outside the bins"):
+        recall_by_bin([181.0], [True], ROTATION_BINS_DEG)
+    with pytest.raises(ValueError, match="increasing"):
+        recall_by_bin([10.0], [True], (0.0, 90.0, 90.0))
+    assert yaw_deg(make_transform(axis_angle_to_matrix(np.array([0.0, 0.0, -2.0])), np.zeros(3))) == pytest.approx(
+        np.degrees(2.0))

@@ -25,6 +25,22 @@ def test_a_named_command_imports_only_its_module():
     assert _probe(["simulate", "--help"]) == "['simulate'] False False"
 
 
+HEAVY_PROBE = """
+import sys
+from flat_ros.cli import build_parser
+build_parser({argv!r})
+print(sorted(name for name in ('matplotlib', 'open3d', 'rclpy', 'rosbags', 'torch') if name in sys.modules))
+"""
+
+
+@pytest.mark.parametrize("command", ["bag-eval", "bag-play", "benchmark", "demo", "loop-check", "register", "train"])
+def test_a_command_parser_starts_without_the_heavy_libraries(command):
+    # These commands import torch, open3d, rosbags, matplotlib and rclpy where they run, not to declare options.
+    done = subprocess.run([sys.executable, "-c", HEAVY_PROBE.format(argv=[command, "--help"])], capture_output=True,
+                          text=True, timeout=120, check=True)
+    assert done.stdout.strip() == "[]"
+
+
 @pytest.mark.parametrize("argv", [["--help"], ["no-such-command"], []])
 def test_help_and_unknown_commands_list_every_command(argv):
     choices = _probe(argv)

@@ -22,6 +22,7 @@ from flat_ros.registration.heading_search import FitScorer, HeadingSearch, rotat
 pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 SEARCH_OFF = {"heading_search": {"below_confidence": 0.0}}
+# The search's outcomes below are those of the whole search: no time budget (whose reach depends on the CPU's load).
 
 
 def registered(pair, result) -> bool:
@@ -125,7 +126,7 @@ def turn_pair():
 
 def test_a_pair_across_a_turn_is_registered_by_the_search(turn_pair):
     straight = FlatRegistrar("outdoor", overrides=SEARCH_OFF).register(turn_pair.source, turn_pair.target)
-    searched = FlatRegistrar("outdoor").register(turn_pair.source, turn_pair.target)
+    searched = FlatRegistrar("outdoor", time_budget_s=None).register(turn_pair.source, turn_pair.target)
     assert not registered(turn_pair, straight)
     assert straight.source_heading_deg == 0.0 and "heading_search" not in straight.timings
     assert registered(turn_pair, searched), searched.warnings
@@ -139,7 +140,7 @@ def test_a_pair_across_a_turn_is_registered_by_the_search(turn_pair):
 def test_a_scale_whose_clouds_are_too_large_is_skipped_and_said(turn_pair, monkeypatch):
     """With the superpoint limit at the pair's count at scale 1, the finer view cannot be prepared: the search
     goes on without it, registers the pair by a turn, and the result says the scale was skipped."""
-    registrar = FlatRegistrar("outdoor")
+    registrar = FlatRegistrar("outdoor", time_budget_s=None)
     coarsest = max(registrar.cloud_pyramid(cloud, name, [])[1].points[-1].shape[0]
                    for cloud, name in ((turn_pair.source, "source"), (turn_pair.target, "target")))
     monkeypatch.setattr(flat_registrar, "MAX_SUPERPOINTS", coarsest)
@@ -151,7 +152,7 @@ def test_a_scale_whose_clouds_are_too_large_is_skipped_and_said(turn_pair, monke
 
 def test_a_confident_pair_is_not_searched():
     pair = simulate_pair("outdoor", 600001, (0.1, 0.95), separation_range_m=(10, 15))
-    result = FlatRegistrar("outdoor").register(pair.source, pair.target)
+    result = FlatRegistrar("outdoor", time_budget_s=None).register(pair.source, pair.target)
     assert registered(pair, result)
     assert result.confidence >= 0.02
     assert result.source_heading_deg == 0.0 and "heading_search" not in result.timings
@@ -166,7 +167,7 @@ def test_a_loop_closed_driving_the_other_way_is_registered_at_180_degrees():
     source = pair.source @ turn[:3, :3].T
     reversed_pair = replace(pair, source=source, T_target_source=pair.T_target_source @ np.linalg.inv(turn))
     straight = FlatRegistrar("outdoor", overrides=SEARCH_OFF).register(source, pair.target)
-    searched = FlatRegistrar("outdoor").register(source, pair.target)
+    searched = FlatRegistrar("outdoor", time_budget_s=None).register(source, pair.target)
     assert not registered(reversed_pair, straight)
     assert registered(reversed_pair, searched), searched.warnings
     assert searched.source_heading_deg == 180.0
@@ -183,7 +184,8 @@ def test_the_node_publishes_a_reversed_loop_closure_with_its_turn(harness_factor
     turn = yaw_rotation(180.0)
     truth = pair.T_target_source.copy()
     truth[:3, :3] = truth[:3, :3] @ turn.T
-    harness = harness_factory(mode="pair", method="flat", preset="outdoor", voxel_size=0.0)
+    harness = harness_factory(mode="pair", method="flat", preset="outdoor", voxel_size=0.0,
+                              time_budget_s=3600.0)
     harness.send_points("target", pair.target, stamp(10.0), "map")
     harness.send_points("source", pair.source @ turn.T, stamp(10.0), "velodyne")
     assert wait_for(lambda: harness.messages("quality"), 120.0)
@@ -198,9 +200,10 @@ def test_a_slide_along_a_street_is_corrected_by_a_further_hypothesis():
     """Test pair 1 300 056: the best RANSAC consensus slides the scan 6.7 m along the street; the next hypothesis of
     the same matches is the truth, and it lays more of the source onto the target."""
     pair = simulate_pair("outdoor", 1300056, (0.1, 0.95), separation_range_m=(10, 15))
-    one_hypothesis = FlatRegistrar("outdoor", overrides={"heading_search": {"hypotheses": 1, "scales": []}})
+    one_hypothesis = FlatRegistrar("outdoor", overrides={"heading_search": {"hypotheses": 1, "scales": []}},
+                                   time_budget_s=None)
     one = one_hypothesis.register(pair.source, pair.target)
-    three = FlatRegistrar("outdoor").register(pair.source, pair.target)
+    three = FlatRegistrar("outdoor", time_budget_s=None).register(pair.source, pair.target)
     assert not registered(pair, one)
     assert registered(pair, three), three.warnings
     assert three.source_heading_deg == 0.0
@@ -212,9 +215,9 @@ def test_a_corner_is_registered_by_the_finer_view():
     fits nearly as well as the truth; both clouds voxelised 1.15 times finer, with the source turned by 270
     degrees, give the truth, which fits best."""
     pair = simulate_pair("outdoor", 1300084, (0.1, 0.95), separation_range_m=(10, 15))
-    no_scales = FlatRegistrar("outdoor", overrides={"heading_search": {"scales": []}})
+    no_scales = FlatRegistrar("outdoor", overrides={"heading_search": {"scales": []}}, time_budget_s=None)
     unscaled = no_scales.register(pair.source, pair.target)
-    scaled = FlatRegistrar("outdoor").register(pair.source, pair.target)
+    scaled = FlatRegistrar("outdoor", time_budget_s=None).register(pair.source, pair.target)
     assert not registered(pair, unscaled) and unscaled.input_scale == 1.0
     assert registered(pair, scaled), scaled.warnings
     assert scaled.input_scale == 1.15 and scaled.source_heading_deg == 270.0

@@ -11,7 +11,7 @@ import pytest
 from flat_ros.bags.ground_truth import relative_transform
 from flat_ros.bags.reader import BagReader
 from flat_ros.cli import main
-from flat_ros.commands.make_bag import BagLayout, write_sequence_bag
+from flat_ros.bags.sequence_bag import BagLayout, write_sequence_bag
 from flat_ros.evaluation.bag_eval import PairRecord
 from flat_ros.evaluation.loop_closure import AcceptancePolicy, decide, pr_curve, precision_recall, read_candidates
 

@@ -88,7 +88,27 @@ def test_collinear_inliers_are_degenerate() -> None:
     assert assess(result, QualityThresholds(min_inliers=3, reject_degenerate=False)).accepted
 
 
-@pytest.mark.parametrize("kwargs, message", [({"min_inliers": -1}, "min_inliers"),
+def test_the_p_correct_gate_is_the_results_own_unless_overridden() -> None:
+    """A result carries its registrar's default gate (the preset's min_p_correct); the thresholds may set another
+    or switch it off (0); a result without a calibration (p_correct None) is not held by it."""
+    rng = np.random.default_rng(4)
+    source = rng.uniform(-1, 1, (60, 3))
+    result = correspondences_result(source, motion(0.2, 0.1, 0), np.ones(60, bool))
+    result.p_correct, result.min_p_correct = 0.42, 0.9
+    report = assess(result, QualityThresholds())
+    assert report.failed_checks == ("min_p_correct",) and "p_correct 0.420 < 0.900" in report.reason
+    assert report.p_correct == 0.42 and report.min_p_correct == 0.9
+    assert report.as_dict()["p_correct"] == 0.42
+    assert assess(result, QualityThresholds(min_p_correct=0.4)).accepted
+    assert assess(result, QualityThresholds(min_p_correct=0.0)).accepted
+    assert not assess(result, QualityThresholds(min_p_correct=0.5)).accepted
+    result.p_correct = None
+    uncalibrated = assess(result, QualityThresholds())
+    assert uncalibrated.accepted and uncalibrated.p_correct == -1.0
+
+
+@pytest.mark.parametrize("kwargs, message", [({"min_p_correct": 1.5}, "min_p_correct"),
+                                             ({"min_inliers": -1}, "min_inliers"),
                                              ({"min_inlier_ratio": 1.5}, "min_inlier_ratio"),
                                              ({"max_rmse": 0.0}, "max_rmse"),
                                              ({"max_icp_translation": float("nan")}, "max_icp_translation")])

@@ -7,7 +7,7 @@
 #   tools/evaluate_weights.sh indoor|outdoor [WEIGHTS] [OUT_DIR] [REFINE]
 #
 # outdoor sets: "kitti" (the KITTI protocol: scans 10-15 m apart, 96 pairs, seeds 1 300 000+), "kitti_b" (the
-# same protocol, seeds 1 400 000+: first scored after the thirteenth session's search design was fixed) and "wide"
+# same protocol, seeds 1 400 000+: scored only after the heading search's settings were fixed) and "wide"
 # (10-60 m apart, overlap 10-90 %, 24 pairs, seeds 1 200 000+, much harder than KITTI).
 # indoor sets: "match" (overlap 30-90 %, 96 pairs, seeds 1 000 000+) and "lomatch" (10-30 %, 96 pairs, seeds
 # 1 100 000+). The sets the targets are read on hold 96 pairs, so that one failure moves the recall by 1 %.

@@ -9,8 +9,7 @@
 #
 # REFINE (preset | none | kiss_icp | open3d, default preset: the preset's refinement.method) is FLAT's ICP
 # refinement. Prints one line per snapshot (step, IR, FMR, RR) and the best (ties go to the later, longer-trained
-# one); results in RUN_DIR/selection96_REFINE/, or RUN_DIR/selection96/ for none (the first 24 pairs are the
-# 24-pair set of earlier sessions, whose results are in RUN_DIR/selection/).
+# one); results in RUN_DIR/selection96_REFINE/, or RUN_DIR/selection96/ for none.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 usage="usage: tools/select_checkpoint.sh indoor|outdoor RUN_DIR [MIN_STEP] [REFINE]"

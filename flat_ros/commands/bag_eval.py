@@ -7,15 +7,20 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from flat_ros.bags.ground_truth import GroundTruthSpec, parse_extrinsic
 from flat_ros.bags.pair_policies import POLICIES
 from flat_ros.cli_options import add_refine_argument
-from flat_ros.evaluation.bag_eval import EvalInputs, evaluate_bag, load_inputs, make_pairs, protocol_for_preset
-from flat_ros.evaluation.metrics import BenchmarkProtocol
-from flat_ros.registration.factory import METHODS, build_registrar
-from flat_ros.registration.result import Registrar
+from flat_ros.registration.factory import GLOBAL_BASELINES, METHODS, build_registrar
+
+if TYPE_CHECKING:
+    from flat_ros.bags.ground_truth import GroundTruthSpec
+    from flat_ros.evaluation.bag_eval import EvalInputs
+    from flat_ros.evaluation.metrics import BenchmarkProtocol
+    from flat_ros.registration.result import Registrar
+
+# The bag and plotting modules (rosbags, matplotlib) are imported by the functions that use them, so that the
+# parser (``--help``, the commands that share these options) starts without them.
 
 NAME = "bag-eval"
 HELP = "evaluate registration on a rosbag2 bag (sqlite3 or mcap) against ground truth; writes tables, plots, a bag"
@@ -51,7 +56,8 @@ def add_registrar_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", default=None, help="weights file (default: the preset's shipped weights)")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
     add_refine_argument(parser)
-    parser.add_argument("--voxel-size", type=float, default=None, help="fpfh_ransac voxel (m; default by preset)")
+    parser.add_argument("--voxel-size", type=float, default=None,
+                        help="fpfh_ransac / kiss_matcher voxel (m; default: the preset's baselines)")
     parser.add_argument("--max-rre", type=float, default=None,
                         help="success bound on rotation error, degrees (default: the preset's protocol: "
                              "indoor 3DMatch RMSE < 0.2 m, LiDAR KITTI RRE < 5 deg and RTE < 2 m)")
@@ -91,6 +97,7 @@ def ground_truth_from_args(args: argparse.Namespace) -> GroundTruthSpec | None:
     """The ground truth source the options name, or None when none is named."""
     if not (args.gt_topic or args.gt_file or args.gt_kiss_icp):
         return None
+    from flat_ros.bags.ground_truth import GroundTruthSpec, parse_extrinsic
     extrinsic = parse_extrinsic(args.extrinsic) if args.extrinsic else None
     return GroundTruthSpec(topic=args.gt_topic, file=args.gt_file, kiss_icp=args.gt_kiss_icp,
                            child_frame=args.gt_child_frame, extrinsic=extrinsic,
@@ -99,6 +106,7 @@ def ground_truth_from_args(args: argparse.Namespace) -> GroundTruthSpec | None:
 
 def inputs_from_args(args: argparse.Namespace) -> EvalInputs:
     """Read the bag and ground truth the options name."""
+    from flat_ros.evaluation.bag_eval import load_inputs
     return load_inputs(args.bag, args.topic, args.target_topic, ground_truth_from_args(args), args.gt_tolerance)
 
 
@@ -106,8 +114,9 @@ def registrar_from_args(args: argparse.Namespace) -> Registrar:
     """The registrar the options name."""
     options: dict[str, Any] = {}
     if args.voxel_size is not None:
-        if args.method != "fpfh_ransac":
-            raise ValueError("--voxel-size applies to --method fpfh_ransac only (FLAT's voxel is in the preset)")
+        if args.method not in GLOBAL_BASELINES:
+            raise ValueError(f"--voxel-size applies to --method {' / '.join(GLOBAL_BASELINES)} only (FLAT's voxel "
+                             f"is in the preset)")
         options["voxel_size"] = args.voxel_size
     return build_registrar(args.method, preset=args.preset, weights=args.weights, device=args.device,
                            refine=args.refine, **options)
@@ -115,6 +124,7 @@ def registrar_from_args(args: argparse.Namespace) -> Registrar:
 
 def protocol_from_args(args: argparse.Namespace) -> BenchmarkProtocol:
     """The success criterion: the preset's protocol, with any explicit bound."""
+    from flat_ros.evaluation.bag_eval import protocol_for_preset
     return protocol_for_preset(args.preset, args.max_rre, args.max_rte)
 
 
@@ -124,6 +134,7 @@ def overlap_radius_from_args(args: argparse.Namespace) -> float:
         if args.overlap_radius <= 0:
             raise ValueError(f"--overlap-radius must be positive, got {args.overlap_radius}")
         return args.overlap_radius
+    from flat_ros.evaluation.bag_eval import protocol_for_preset
     return 0.5 if protocol_for_preset(args.preset).name == "kitti" else 0.0375
 
 
@@ -138,6 +149,7 @@ def print_skips(inputs: EvalInputs) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Evaluate and print the summary; exit 0 (the numbers are the result, not the exit code)."""
+    from flat_ros.evaluation.bag_eval import evaluate_bag, make_pairs
     if ground_truth_from_args(args) is None:
         raise ValueError("bag-eval needs ground truth: --gt-topic, --gt-file or --gt-kiss-icp")
     inputs = inputs_from_args(args)

@@ -8,16 +8,20 @@ policy and output options are those of ``bag-eval``; the method is the node's.
 from __future__ import annotations
 
 import argparse
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from flat_ros.bags.pair_policies import POLICIES, Pair
 from flat_ros.commands.bag_eval import (add_input_arguments, add_loop_policy_arguments, add_output_arguments,
                                         format_summary, ground_truth_from_args, inputs_from_args,
                                         overlap_radius_from_args, print_skips, protocol_from_args)
-from flat_ros.evaluation.bag_eval import EvalInputs, evaluate_bag, make_pairs
-from flat_ros.evaluation.bag_play import NodeAddress, NodeRegistrar, PlayOptions, play
-from flat_ros.evaluation.loop_closure import AcceptancePolicy, check_loops, read_candidates
 from flat_ros.interface import NODE_NAME
+
+if TYPE_CHECKING:
+    from flat_ros.evaluation.bag_eval import EvalInputs
+    from flat_ros.evaluation.bag_play import NodeRegistrar, PlayOptions
+
+# The bag, plotting and ROS modules are imported by the functions that use them, so that the parser starts
+# without them.
 
 NAME = "bag-play"
 HELP = ("replay a bag's clouds (and /clock) into a running registration node over DDS, record its outputs and "
@@ -74,6 +78,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _pairs(args: argparse.Namespace, inputs: EvalInputs) -> tuple[list[Pair], list[bool | None] | None]:
     """The pairs to replay (and, for a candidates file, their is_loop flags)."""
+    from flat_ros.evaluation.bag_eval import make_pairs
+    from flat_ros.evaluation.loop_closure import read_candidates
     if args.loop_check and args.candidates:
         return read_candidates(args.candidates, inputs.source.frames, inputs.target.frames, args.sync_tolerance)
     policy = "loops" if args.loop_check else args.policy
@@ -104,6 +110,7 @@ def format_loop_summary(summary: dict[str, Any]) -> str:
 
 def options_from_args(args: argparse.Namespace, storage: str) -> PlayOptions:
     """How to reach the node, from the options."""
+    from flat_ros.evaluation.bag_play import NodeAddress, PlayOptions
     return PlayOptions(NodeAddress(args.node_namespace, args.node_name), args.domain_id, args.timeout,
                        args.discovery_timeout, args.rate, int(round(args.stamp_offset * 1e9)), not args.no_clock,
                        args.out_storage or storage)
@@ -111,6 +118,9 @@ def options_from_args(args: argparse.Namespace, storage: str) -> PlayOptions:
 
 def run(args: argparse.Namespace) -> int:
     """Replay, evaluate and print the summary; exit 0 (the numbers are the result, not the exit code)."""
+    from flat_ros.evaluation.bag_eval import evaluate_bag
+    from flat_ros.evaluation.bag_play import play
+    from flat_ros.evaluation.loop_closure import AcceptancePolicy, check_loops
     if ground_truth_from_args(args) is None:
         raise ValueError("bag-play needs ground truth: --gt-topic, --gt-file or --gt-kiss-icp")
     if args.candidates and not args.loop_check:

@@ -20,16 +20,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from flat_ros.bags.ground_truth import GroundTruthSpec
 from flat_ros.cli_options import REFINEMENTS
 from flat_ros.commands.bag_eval import format_summary
 from flat_ros.commands.bag_play import format_loop_summary
 from flat_ros.config import load_config, resolve_weights
-from flat_ros.evaluation.bag_eval import evaluate_bag, load_inputs, make_pairs, protocol_for_preset
-from flat_ros.evaluation.bag_play import NodeAddress, NodeRegistrar, PlayOptions, play
-from flat_ros.evaluation.demo import DemoDrive, NodeProcess, ResultPrinter, ensure_drive_bag, plot_demo
-from flat_ros.evaluation.loop_closure import AcceptancePolicy, check_loops
 from flat_ros.registration.factory import METHODS
+
+# The bag, plotting, simulator and ROS modules are imported by run(), so that the parser starts without them.
 
 NAME = "demo"
 HELP = ("the main job end to end: a simulated LiDAR drive replayed through the registration node over DDS "
@@ -106,6 +103,11 @@ def _node_parameters(args: argparse.Namespace, refinement: str, name: str) -> di
 
 def run(args: argparse.Namespace) -> int:
     """Build or reuse the bag, start the nodes, replay, print the results and the summary."""
+    from flat_ros.bags.ground_truth import GroundTruthSpec
+    from flat_ros.evaluation.bag_eval import evaluate_bag, load_inputs, make_pairs, protocol_for_preset
+    from flat_ros.evaluation.bag_play import NodeAddress, NodeRegistrar, PlayOptions, play
+    from flat_ros.evaluation.demo import DemoDrive, NodeProcess, ResultPrinter, ensure_drive_bag, plot_demo
+    from flat_ros.evaluation.loop_closure import AcceptancePolicy, check_loops
     started = time.perf_counter()
     refinement = _refinement(args)
     drive = DemoDrive(args.scans, args.spacing, args.seed, args.beams, args.azimuth_steps)

@@ -12,8 +12,8 @@ import argparse
 from flat_ros.commands.bag_eval import (add_input_arguments, add_loop_policy_arguments, add_output_arguments,
                                         add_registrar_arguments, inputs_from_args, protocol_from_args,
                                         overlap_radius_from_args, print_skips, registrar_from_args)
-from flat_ros.evaluation.bag_eval import make_pairs
-from flat_ros.evaluation.loop_closure import AcceptancePolicy, check_loops, read_candidates
+
+# The bag and plotting modules are imported by run(), so that the parser starts without them.
 
 NAME = "loop-check"
 HELP = "accept/reject loop-closure candidates from a file or a bag; precision, recall and PR curve against truth"
@@ -28,6 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_loop_policy_arguments(parser)
     parser.add_argument("--min-confidence", type=float, default=0.0, help="accept at confidence >= this")
     parser.add_argument("--min-inliers", type=int, default=0, help="accept with at least this many inliers")
+    parser.add_argument("--min-p-correct", type=float, default=0.0,
+                        help="accept at a calibrated p_correct >= this (FLAT with a calibration; default 0: off)")
     parser.add_argument("--min-overlap", type=float, default=0.3,
                         help="a candidate is a true loop when its scans overlap at least this much (ground truth)")
     add_registrar_arguments(parser)
@@ -40,6 +42,8 @@ def _percent(value: float | None) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Check the candidates and print the verdict counts (and precision / recall with ground truth)."""
+    from flat_ros.evaluation.bag_eval import make_pairs
+    from flat_ros.evaluation.loop_closure import AcceptancePolicy, check_loops, read_candidates
     inputs = inputs_from_args(args)
     print_skips(inputs)
     flags = None
@@ -53,10 +57,11 @@ def run(args: argparse.Namespace) -> int:
         pairs = make_pairs(inputs, "loops", loop_radius=args.loop_radius, loop_min_gap_s=args.loop_min_gap,
                            loop_max_per_source=args.loop_max_per_source)
     summary = check_loops(inputs, pairs, registrar_from_args(args), protocol_from_args(args),
-                          AcceptancePolicy(args.min_confidence, args.min_inliers), args.out,
+                          AcceptancePolicy(args.min_confidence, args.min_inliers, args.min_p_correct), args.out,
                           overlap_radius_from_args(args), args.min_overlap, flags, progress=not args.no_progress)
     print(f"{summary['candidates']} candidates, {summary['accepted']} accepted "
-          f"(confidence >= {args.min_confidence:g}, inliers >= {args.min_inliers})")
+          f"(confidence >= {args.min_confidence:g}, inliers >= {args.min_inliers}, p_correct >= "
+          f"{args.min_p_correct:g})")
     if "at_thresholds" in summary:
         pr = summary["at_thresholds"]
         print(f"against {summary['ground_truth']}: {pr['true_loops']} true loops, "
@@ -66,5 +71,8 @@ def run(args: argparse.Namespace) -> int:
         else:
             print(f"100% precision at confidence >= {summary['full_precision_confidence']:.4g} "
                   f"(recall {_percent(summary['full_precision_recall'])})")
+        if summary.get("full_precision_p_correct") is not None:
+            print(f"100% precision at p_correct >= {summary['full_precision_p_correct']:.4g} "
+                  f"(recall {_percent(summary['full_precision_p_correct_recall'])})")
     print(f"outputs in {args.out}")
     return 0

@@ -1,64 +1,26 @@
 """``flat-ros make-bag OUT``: write a rosbag2 bag (sqlite3 or mcap) with clouds and ground-truth poses.
 
-Sources: a KITTI odometry sequence directory, a pairs-format directory, or a simulated LiDAR drive. Ground truth is
+Sources: a KITTI odometry sequence directory, a scan directory, a pairs-format directory, or a simulated LiDAR
+drive. Ground truth is
 world_T_sensor of the LiDAR on its own topic (PoseStamped, Odometry or TF), so ``bag-eval --gt-topic`` reads it.
 """
 from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from flat_ros.bags.ground_truth import kitti_rows_to_poses, read_kitti_poses
+from flat_ros.bags.sequence_bag import GT_TYPES, BagLayout, write_ground_truth, write_sequence_bag
 from flat_ros.bags.writer import BagWriter
 from flat_ros.geometry.transforms import invert_transform
 from flat_ros.io.files import load_cloud
 
 NAME = "make-bag"
-HELP = "write a rosbag2 bag from a KITTI sequence, a pairs-format directory or the simulator, with ground truth"
-GT_TYPES = ("pose", "odometry", "tf")
-
-
-@dataclass
-class BagLayout:
-    """Topic and frame names of a bag we write."""
-
-    topic: str = "/points"
-    gt_topic: str = "/ground_truth"
-    gt_type: str = "pose"
-    frame_id: str = "lidar"
-    world_frame: str = "world"
-
-    def __post_init__(self) -> None:
-        if self.gt_type not in GT_TYPES:
-            raise ValueError(f"unknown ground truth type '{self.gt_type}'; choose one of {', '.join(GT_TYPES)}")
-        if self.topic == self.gt_topic:
-            raise ValueError(f"the cloud topic and the ground truth topic must differ (both '{self.topic}')")
-
-
-def write_ground_truth(bag: BagWriter, layout: BagLayout, stamp_ns: int, pose: np.ndarray) -> None:
-    """One ground-truth pose of the sensor frame in the world frame, as the layout's message type."""
-    if layout.gt_type == "pose":
-        bag.write_pose(layout.gt_topic, stamp_ns, layout.world_frame, pose)
-    elif layout.gt_type == "odometry":
-        bag.write_odometry(layout.gt_topic, stamp_ns, layout.world_frame, layout.frame_id, pose)
-    else:
-        bag.write_tf(layout.gt_topic, stamp_ns, layout.world_frame, layout.frame_id, pose)
-
-
-def write_sequence_bag(out: str | Path, clouds: list[np.ndarray], stamps_ns: np.ndarray,
-                       poses: np.ndarray | None, layout: BagLayout, storage: str, origin: str) -> int:
-    """Clouds (and, when known, their world_T_sensor poses) at their stamps; returns the number of clouds."""
-    with BagWriter(out, storage) as bag:
-        bag.set_custom_data("flat_ros.origin", origin)
-        for index, (points, stamp) in enumerate(zip(clouds, stamps_ns)):
-            bag.write_cloud(layout.topic, int(stamp), layout.frame_id, points)
-            if poses is not None:
-                write_ground_truth(bag, layout, int(stamp), poses[index])
-    return len(clouds)
+HELP = ("write a rosbag2 bag from a KITTI sequence, a scan directory, a pairs-format directory or the simulator, "
+        "with ground truth")
 
 
 def write_drive_bag(out: str | Path, num_scans: int, layout: BagLayout, storage: str = "sqlite3", seed: int = 0,
@@ -130,6 +92,21 @@ def write_kitti_bag(out: str | Path, sequence: str | Path, layout: BagLayout, st
     return write_sequence_bag(out, clouds, stamps, poses, layout, storage, f"KITTI sequence {sequence}")
 
 
+def write_scans_bag(out: str | Path, directory: str | Path, layout: BagLayout, storage: str = "sqlite3",
+                    poses_file: str | None = None, times: str | None = None) -> tuple[int, bool]:
+    """A scan directory (``flat_ros.data.sequences``: cloud files sorted by name, or ``scans/`` with ``poses.txt``
+    and ``times.txt`` beside it) at its stamps, with the poses of ``poses_file`` (KITTI or TUM) or of its
+    ``poses.txt`` when there are any. Returns the number of clouds and whether poses were written."""
+    from flat_ros.data.sequences import attach_poses, read_scan_directory
+
+    sequence = read_scan_directory(directory, times)
+    if poses_file is not None:
+        attach_poses(sequence, poses_file)
+    count = write_sequence_bag(out, sequence.scans, sequence.stamps_ns, sequence.poses, layout, storage,
+                               f"{sequence.origin}, poses: {sequence.pose_source}")
+    return count, sequence.poses is not None
+
+
 def write_pairs_bag(out: str | Path, pairs_dir: str | Path, layout: BagLayout, storage: str = "sqlite3",
                     target_topic: str = "/target", period_s: float = 1.0, offset_s: float = 0.01,
                     trusted: bool = False) -> int:
@@ -173,6 +150,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     source.add_argument("--kitti", metavar="SEQ_DIR", help="KITTI odometry sequence directory (velodyne/*.bin)")
     source.add_argument("--pairs", metavar="DIR", help="pairs-format directory (pairs.json + clouds)")
     source.add_argument("--simulate-drive", type=int, metavar="N", help="simulate a LiDAR drive of N scans")
+    source.add_argument("--scans", metavar="DIR",
+                        help="scan directory: .npy .pcd .ply .bin files sorted by name (or scans/ with poses.txt "
+                             "and times.txt beside it)")
     parser.add_argument("--storage", default="sqlite3", choices=("sqlite3", "mcap"))
     parser.add_argument("--topic", default="/points", help="cloud topic (the source topic for --pairs)")
     parser.add_argument("--target-topic", default="/target", help="--pairs: topic of the target clouds")
@@ -183,6 +163,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--world-frame", default="world", help="frame of the ground-truth poses")
     parser.add_argument("--trusted", action="store_true", help="--pairs: allow pickled 3DMatch .pth clouds")
     parser.add_argument("--kitti-poses", default=None, help="KITTI poses file (default: found next to the sequence)")
+    parser.add_argument("--poses", default=None, help="--scans: KITTI or TUM poses file (default: DIR/poses.txt)")
+    parser.add_argument("--times", default=None, help="--scans: times in seconds, one a line (default: "
+                        "DIR/times.txt, else 10 Hz)")
     parser.add_argument("--max-scans", type=int, default=None, help="KITTI: only the first N scans")
     parser.add_argument("--seed", type=int, default=0, help="simulator seed")
     parser.add_argument("--spacing", type=float, default=1.0, help="simulator: metres between scans")
@@ -198,6 +181,10 @@ def run(args: argparse.Namespace) -> int:
         count = write_kitti_bag(args.out, args.kitti, layout, args.storage, args.kitti_poses, args.max_scans)
         if _kitti_poses_file(Path(args.kitti), args.kitti_poses) is None:
             print(f"note: no poses file found for {args.kitti}; the bag holds clouds only")
+    elif args.scans:
+        count, posed = write_scans_bag(args.out, args.scans, layout, args.storage, args.poses, args.times)
+        if not posed:
+            print(f"note: no poses for {args.scans} (no --poses, no poses.txt); the bag holds clouds only")
     elif args.pairs:
         count = write_pairs_bag(args.out, args.pairs, layout, args.storage, args.target_topic, trusted=args.trusted)
     else:

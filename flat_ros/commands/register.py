@@ -7,7 +7,7 @@ import logging
 
 import numpy as np
 
-from flat_ros.cli_options import add_refine_argument
+from flat_ros.cli_options import add_refine_argument, add_time_budget_argument
 from flat_ros.io.files import load_cloud
 from flat_ros.registration.factory import METHODS, build_registrar
 from flat_ros.registration.result import RegistrationResult
@@ -24,6 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", default=None, help="weights file (default: the preset's shipped weights)")
     parser.add_argument("--method", default="flat", choices=METHODS)
     add_refine_argument(parser)
+    add_time_budget_argument(parser)
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
     parser.add_argument("--trusted", action="store_true", help="allow pickled 3DMatch .pth files (trusted only)")
     parser.add_argument("--json", action="store_true", help="print exactly one JSON object on the last line")
@@ -38,6 +39,9 @@ def summary(result: RegistrationResult) -> str:
     lines.append(f"correspondences: {len(result.correspondences)}, inliers: {result.inliers} "
                  f"({100 * result.inlier_ratio:.1f}%), inlier RMSE: {result.inlier_rmse:.4f} m, "
                  f"confidence: {result.confidence:.3f}")
+    p_correct = "n/a (no calibration)" if result.p_correct is None else f"{result.p_correct:.3f}"
+    gate = "" if result.min_p_correct is None else f" (gate p_correct >= {result.min_p_correct:.3f})"
+    lines.append(f"p_correct: {p_correct}, accepted: {'yes' if result.accepted else 'no'}{gate}")
     if result.refinement is not None:
         r = result.refinement
         lines.append(f"refinement {r.method}: fitness {r.fitness:.3f}, rmse {r.rmse:.4f} m, moved "
@@ -54,8 +58,9 @@ def run(args: argparse.Namespace) -> int:
         logging.disable(logging.WARNING)  # keep stdout machine-readable; warnings travel in the JSON
     source = load_cloud(args.source, trusted=args.trusted)
     target = load_cloud(args.target, trusted=args.trusted)
+    options = {} if args.method != "flat" or args.time_budget == "preset" else {"time_budget_s": args.time_budget}
     registrar = build_registrar(args.method, preset=args.preset, weights=args.weights, device=args.device,
-                                refine=args.refine)
+                                refine=args.refine, **options)
     result = registrar.register(source, target)
     if args.json:
         print(json.dumps(result.to_dict()))

@@ -7,7 +7,7 @@ import time
 import numpy as np
 from tqdm import tqdm
 
-from flat_ros.data.simulator import KINDS, simulate_pair, write_pairs_dir
+from flat_ros.data.simulator import KINDS, SENSORS, simulate_pair, write_pairs_dir
 
 NAME = "simulate"
 HELP = "simulate indoor RGB-D or outdoor LiDAR pairs with ground truth and write them in the pairs format"
@@ -25,6 +25,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="outdoor: least distance between the two scans in metres (10 for the KITTI protocol)")
     parser.add_argument("--max-separation", type=float, default=60.0,
                         help="outdoor: largest distance between the two scans in metres (default 60)")
+    parser.add_argument("--sensor", choices=SENSORS, default=None,
+                        help="outdoor: a real sensor's model, or 'random' (one per pair); default: the simulator's "
+                             "HDL-64-like LiDAR")
+    parser.add_argument("--clutter", action="store_true",
+                        help="outdoor: vegetation, vans, signs, lamp posts, mounds and moving traffic")
+    parser.add_argument("--height-jitter", type=float, default=0.0,
+                        help="outdoor: draw the sensor's mount height within +- this many metres (default 0)")
+    parser.add_argument("--pitch-jitter", type=float, default=0.0,
+                        help="outdoor: pitch and roll each scan's sensor by up to this many degrees (default 0)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -35,7 +44,10 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
     options = {}
     if args.kind == "outdoor":
-        options["separation_range_m"] = (args.min_separation, args.max_separation)
+        options.update(separation_range_m=(args.min_separation, args.max_separation), sensor=args.sensor,
+                       clutter=args.clutter, height_jitter_m=args.height_jitter, pitch_jitter_deg=args.pitch_jitter)
+    elif args.sensor is not None or args.clutter or args.height_jitter or args.pitch_jitter:
+        raise ValueError("--sensor, --clutter, --height-jitter and --pitch-jitter apply to --kind outdoor only")
     start, cpu_start = time.perf_counter(), time.process_time()
     pairs = [simulate_pair(args.kind, args.seed + k, tuple(args.overlap), **options)
              for k in tqdm(range(args.pairs), desc=f"simulate {args.kind}", unit="pair")]

@@ -2,7 +2,9 @@
 
 Two families: indoor rooms (walls with door and window openings, floor, ceiling, furniture and clutter) and outdoor
 streets (rough sloped ground, facades with recesses, parked cars, poles, trees, walls and kerbs along a closed loop
-road). Primitives come from open3d's legacy mesh factories; they are gathered as numpy arrays and merged once into an
+road). Streets can be cluttered further (``street_loop(..., clutter_rng=...)``: bushes and leafy trees made of loose
+leaf triangles, which scatter returns through their volume as real vegetation does, vans, signs, lamp posts and
+mounds) and carry :class:`Traffic`, cars and pedestrians that move between two scans. Primitives come from open3d's legacy mesh factories; they are gathered as numpy arrays and merged once into an
 ``open3d.t.geometry.TriangleMesh``, which is what ``RaycastingScene`` consumes.
 """
 from __future__ import annotations
@@ -27,7 +29,8 @@ class MeshBuilder:
     """Accumulates primitive meshes (as vertex/triangle arrays) and merges them into one tensor mesh.
 
     Gathering arrays and concatenating once is much faster than adding open3d meshes one by one. Every solid also
-    records its axis-aligned bounding box so that sensor placement can avoid the inside of objects.
+    records its axis-aligned bounding box so that sensor placement can avoid the inside of objects, and every tree
+    crown its centre and radius (``crowns``), so that clutter can grow leaves around it.
     """
 
     def __init__(self) -> None:
@@ -35,6 +38,7 @@ class MeshBuilder:
         self._triangles: list[np.ndarray] = []
         self._count = 0
         self.boxes: list[np.ndarray] = []
+        self.crowns: list[tuple[np.ndarray, float]] = []
 
     def add_arrays(self, vertices: np.ndarray, triangles: np.ndarray, solid: bool = True) -> None:
         """Add a mesh given in world coordinates; ``solid`` ones are recorded as obstacles."""
@@ -467,7 +471,9 @@ def _tree(builder: MeshBuilder, terrain: Terrain, xy: np.ndarray, rng: np.random
     trunk = rng.uniform(2.0, 4.0)
     builder.cylinder(rng.uniform(0.12, 0.3), trunk + 0.5, np.array([*xy, z - 0.3]), resolution=8)
     radius = rng.uniform(1.2, 3.0)
-    builder.sphere(radius, np.array([*xy, z + trunk + radius * 0.8]), resolution=6)
+    centre = np.array([*xy, z + trunk + radius * 0.8])
+    builder.sphere(radius, centre, resolution=6)
+    builder.crowns.append((centre, radius))
 
 
 def _kerbs(builder: MeshBuilder, route: LoopRoute, terrain: Terrain, road_half: float, step: float = 3.0) -> None:
@@ -525,8 +531,133 @@ def _street_furniture(builder: MeshBuilder, route: LoopRoute, terrain: Terrain, 
             s += rng.uniform(5.5, 12.0)
 
 
-def street_loop(rng: np.random.Generator, loop_length: float | None = None) -> StreetScene:
-    """A street along a closed rounded-rectangle loop of ``loop_length`` m (random in 120-300 m when None)."""
+def _foliage(builder: MeshBuilder, centre: np.ndarray, radii: np.ndarray, leaves: int, rng: np.random.Generator,
+             yaw: float = 0.0) -> None:
+    """``leaves`` small randomly turned triangles (0.15-0.4 m) filling an ellipsoid of semi-axes ``radii`` (turned
+    by ``yaw`` about z).
+
+    Rays pass between the leaves and stop at any depth inside the crown, so the returns scatter through its volume
+    (unstructured points, as real foliage gives) instead of lying on a smooth surface.
+    """
+    direction = rng.normal(size=(leaves, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    corner = centre + (direction * rng.random(leaves)[:, None] ** (1 / 3) * radii) @ _yaw_matrix(yaw).T
+    edges = rng.normal(size=(2, leaves, 3))
+    edges *= (rng.uniform(0.15, 0.4, leaves) / np.linalg.norm(edges, axis=2))[..., None]
+    vertices = np.stack([corner, corner + edges[0], corner + edges[1]], axis=1).reshape(-1, 3)
+    builder.add_arrays(vertices, np.arange(3 * leaves).reshape(-1, 3), solid=False)
+
+
+def _mound(builder: MeshBuilder, terrain: Terrain, xy: np.ndarray, rng: np.random.Generator) -> None:
+    """A low, flattened, partly buried ellipsoid: a bump of uneven ground off the road."""
+    radii = np.array([rng.uniform(1.0, 4.0), rng.uniform(1.0, 4.0), rng.uniform(0.3, 1.0)])
+    mesh = o3d.geometry.TriangleMesh.create_sphere(1.0, resolution=8)
+    R = _yaw_matrix(rng.uniform(0, np.pi)) @ np.diag(radii)
+    builder.add_legacy(mesh, R, np.array([*xy, float(terrain.height(xy)) - 0.4 * radii[2]]), solid=False)
+
+
+def _street_clutter(builder: MeshBuilder, route: LoopRoute, terrain: Terrain, road_half: float, sidewalk: float,
+                    rng: np.random.Generator) -> None:
+    """Vegetation, vans, signs, lamp posts and mounds along both sides of the loop (``street_loop``'s clutter).
+
+    The street's own tree crowns (smooth spheres) get a shell of loose leaves. How green a street is varies: a
+    greenery level drawn per street sets the shares of bushes, hedges and leafy trees among the clutter.
+    """
+    for centre, radius in list(builder.crowns):
+        _foliage(builder, centre, np.full(3, 1.4 * radius), int(300 * radius), rng)
+    greenery = rng.uniform(0.0, 1.0)
+    kinds = ["bush", "hedge", "tree", "sign", "lamp", "van", "mound"]
+    weights = np.array([0.25 + 0.35 * greenery, 0.1 + 0.2 * greenery, 0.15 + 0.25 * greenery, .15, .1, .1, .15])
+    for side in (-1.0, 1.0):
+        s = rng.uniform(0.0, 6.0)
+        while s < route.length:
+            kind = rng.choice(kinds, p=weights / weights.sum())
+            kerb = road_half + rng.uniform(0.4, sidewalk - 0.3)
+            xy, heading = route.offset_point(s, side * kerb)
+            z = float(terrain.height(xy))
+            if kind in ("bush", "hedge"):
+                radii = (np.array([rng.uniform(0.5, 2.0), rng.uniform(0.4, 1.0), rng.uniform(0.4, 1.0)])
+                         if kind == "bush" else
+                         np.array([rng.uniform(2.0, 6.0), rng.uniform(0.4, 0.8), rng.uniform(0.5, 1.0)]))
+                _foliage(builder, np.array([*xy, z + 0.8 * radii[2]]), radii, int(60 * radii.sum()), rng,
+                         float(heading))
+            elif kind == "tree":
+                trunk, radius = rng.uniform(1.5, 4.0), rng.uniform(1.5, 3.5)
+                builder.cylinder(rng.uniform(0.1, 0.3), trunk + 0.5, np.array([*xy, z - 0.3]), resolution=8)
+                _foliage(builder, np.array([*xy, z + trunk + radius * 0.8]), np.full(3, radius),
+                         int(rng.integers(400, 800)), rng)
+            elif kind in ("sign", "lamp"):
+                height = rng.uniform(2.0, 3.5) if kind == "sign" else rng.uniform(5.0, 9.0)
+                builder.cylinder(rng.uniform(0.04, 0.1), height, np.array([*xy, z - 0.2]), resolution=6)
+                towards_road = -side * np.array([-np.sin(heading), np.cos(heading)])
+                size, offset = ((0.05, rng.uniform(0.5, 1.2), rng.uniform(0.5, 1.0)), 0.0) if kind == "sign" \
+                    else ((0.15, 1.8, 0.12), 0.9)
+                builder.box(size, np.array([*(xy + offset * towards_road), z + height - size[2] / 2]),
+                            float(heading) + (np.pi / 2 if kind == "lamp" else 0.0))
+            elif kind == "van":
+                xy, heading = route.offset_point(s, side * (road_half - 1.2))
+                length, height = rng.uniform(5.0, 7.5), rng.uniform(2.0, 2.9)
+                builder.box((length, rng.uniform(1.9, 2.3), height - 0.3),
+                            np.array([*xy, float(terrain.height(xy)) + 0.3 + (height - 0.3) / 2]), float(heading))
+            else:
+                away = road_half + sidewalk + rng.uniform(1.0, 25.0)
+                _mound(builder, terrain, route.offset_point(s, side * away)[0], rng)
+            s += rng.uniform(3.0, 12.0)
+
+
+@dataclass
+class Traffic:
+    """Cars on the road and pedestrians on the sidewalks, moving along the loop at constant speeds.
+
+    Each mover has an arc length at time 0 (``s0``), a lateral offset, a signed speed (m/s, along the loop) and is a
+    car or not (a pedestrian); :meth:`mesh_at` places them at a time, so two scans taken at different times see
+    them in different places (or only one scan sees them), as real drives do.
+    """
+
+    s0: np.ndarray
+    lateral: np.ndarray
+    speed: np.ndarray
+    is_car: np.ndarray
+    sizes: np.ndarray
+
+    @classmethod
+    def random(cls, rng: np.random.Generator, scene: "StreetScene", around_s: float, count: int = 12,
+               spread_m: float = 60.0) -> "Traffic":
+        """``count`` movers within ``spread_m`` of arc length ``around_s``: half cars (3-15 m/s, in both lanes, on
+        the lane's side of the road), half pedestrians (0.5-1.8 m/s, on the sidewalks)."""
+        is_car = np.arange(count) < count // 2
+        lane = rng.choice([-1.0, 1.0], count)
+        lateral = np.where(is_car, lane * scene.road_half_width * rng.uniform(0.2, 0.45, count),
+                           lane * (scene.road_half_width + rng.uniform(0.5, 2.0, count)))
+        speed = np.where(is_car, rng.uniform(3.0, 15.0, count), rng.uniform(0.5, 1.8, count)) * lane
+        sizes = np.where(is_car[:, None], rng.uniform([3.8, 1.7, 1.4], [4.9, 1.95, 1.6], (count, 3)),
+                         rng.uniform([0.3, 0.4, 1.5], [0.5, 0.6, 1.9], (count, 3)))
+        return cls(around_s + rng.uniform(-spread_m, spread_m, count), lateral, speed, is_car, sizes)
+
+    def mesh_at(self, scene: "StreetScene", time_s: float) -> o3d.t.geometry.TriangleMesh:
+        """The movers' boxes at ``time_s`` seconds (a car: body and cabin; a pedestrian: one upright box)."""
+        builder = MeshBuilder()
+        xy, heading = scene.route.frame_at(self.s0 + self.speed * time_s)
+        points = xy + self.lateral[:, None] * np.stack([-np.sin(heading), np.cos(heading)], axis=-1)
+        yaws = heading + np.where(self.speed < 0, np.pi, 0.0)
+        for point, ground, (length, width, height), yaw, car in zip(points, scene.terrain.height(points), self.sizes,
+                                                                    yaws, self.is_car):
+            if car:
+                builder.box((length, width, 0.8), np.array([*point, ground + 0.7]), yaw)
+                builder.box((length * 0.5, width * 0.9, height - 1.1), np.array([*point, ground + 1.1 +
+                                                                                 (height - 1.1) / 2]), yaw)
+            else:
+                builder.box((length, width, height), np.array([*point, ground + height / 2]), yaw)
+        return builder.build()
+
+
+def street_loop(rng: np.random.Generator, loop_length: float | None = None,
+                clutter_rng: np.random.Generator | None = None) -> StreetScene:
+    """A street along a closed rounded-rectangle loop of ``loop_length`` m (random in 120-300 m when None).
+
+    With ``clutter_rng``, clutter drawn from it is added to the same street (the street itself is drawn from
+    ``rng`` alone, so it is the one built without clutter).
+    """
     length = float(loop_length) if loop_length is not None else rng.uniform(120.0, 300.0)
     if length < 60.0:
         raise ValueError(f"street_loop: loop_length must be >= 60 m, got {length}")
@@ -544,5 +675,8 @@ def street_loop(rng: np.random.Generator, loop_length: float | None = None) -> S
     _kerbs(builder, route, terrain, road_half)
     _frontages(builder, route, terrain, road_half, sidewalk, rng)
     _street_furniture(builder, route, terrain, road_half, sidewalk, rng)
-    return StreetScene(builder.build(), route, terrain, road_half,
-                       {"loop_length_m": round(route.length, 3), "road_half_width_m": round(road_half, 3)})
+    meta = {"loop_length_m": round(route.length, 3), "road_half_width_m": round(road_half, 3)}
+    if clutter_rng is not None:
+        _street_clutter(builder, route, terrain, road_half, sidewalk, clutter_rng)
+        meta["clutter"] = True
+    return StreetScene(builder.build(), route, terrain, road_half, meta)

@@ -5,6 +5,11 @@ assumed: the second viewpoint is moved away from the first by a bisection on the
 overlap lands near a target drawn uniformly from the requested range, so pairs spread over that range (including the
 3DLoMatch band, 10-30 %). Indoor fragments must also be registrable (:func:`registrable_fragment`): a lone wall
 patch or a floor-and-wall crease is redrawn, since no method could register it.
+
+Outdoor pairs can be made to look more like real scans (:class:`OutdoorRealism`, all off by default so that a seed
+gives the same pair as before): a real sensor's model (``flat_ros.data.sensors.LIDAR_MODELS``, or one drawn per
+pair), clutter (vegetation, vans, signs, lamp posts, mounds, and traffic that moves between the two scans) and a
+jittered sensor height and tilt. ``flat-ros scan-stats`` compares the result with real scans.
 """
 from __future__ import annotations
 
@@ -15,13 +20,14 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+import open3d as o3d
 
-from flat_ros.data.scenes import IndoorScene, StreetScene, indoor_room, street_loop
-from flat_ros.data.sensors import RGBDCamera, SpinningLidar, make_raycaster
+from flat_ros.data.scenes import IndoorScene, StreetScene, Traffic, indoor_room, street_loop
+from flat_ros.data.sensors import LIDAR_MODELS, RGBDCamera, SpinningLidar, lidar_model, make_raycaster
 from flat_ros.geometry.preprocess import grid_subsample
 from flat_ros.geometry.overlap import overlap_ratio
 from flat_ros.geometry.registrability import translation_constraint
-from flat_ros.geometry.transforms import invert_transform
+from flat_ros.geometry.transforms import axis_angle_to_matrix, invert_transform
 
 KINDS = ("indoor", "outdoor")
 #: Voxel sizes the pairs are made for (the presets' input voxels) and the overlap radius, in voxels.
@@ -39,6 +45,10 @@ MIN_FRAGMENT_POINTS = 5000
 MIN_TRANSLATION_CONSTRAINT = 0.03
 FRAGMENT_NORMAL_RADIUS = 4 * INDOOR_VOXEL
 CATEGORIES = {"indoor": "indoor-sim-rgbd", "outdoor": "outdoor-sim-lidar"}
+#: Sensor names an outdoor pair accepts: the real sensors' models, and "random" (one of them drawn per pair).
+SENSORS = (*LIDAR_MODELS, "random")
+#: Vehicle speed (m/s) that turns the road distance between two scans into the time between them (for traffic).
+DRIVE_SPEED_MPS = 10.0
 
 
 @dataclass
@@ -243,6 +253,81 @@ def _indoor_pair(seed: int, overlap_range: tuple[float, float], frames: int, max
 
 # ---------------------------------------------------------------------------------------------------------- outdoor
 
+@dataclass(frozen=True)
+class OutdoorRealism:
+    """Opt-in realism of outdoor pairs; the defaults leave a seed's pair exactly as it was.
+
+    ``sensor``: a name of ``LIDAR_MODELS`` (its beams, ranges and mount height), "random" for one drawn per pair,
+    or None for the given (or default) ``SpinningLidar``. ``clutter``: vegetation, vans, signs, lamp posts and
+    mounds in the street, and traffic that moves between the two scans. ``height_jitter_m``: the mount height of
+    a pair's sensor is drawn within +- this of its model's. ``pitch_jitter_deg``: each scan's sensor is pitched
+    and rolled by up to this (a braking car, a tilted mount, uneven road).
+    """
+
+    sensor: str | None = None
+    clutter: bool = False
+    height_jitter_m: float = 0.0
+    pitch_jitter_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.sensor is not None and self.sensor not in SENSORS:
+            raise ValueError(f"simulate_pair: sensor must be one of {SENSORS}, got {self.sensor!r}")
+        if not (np.isfinite(self.height_jitter_m) and 0.0 <= self.height_jitter_m <= 1.0):
+            raise ValueError(f"simulate_pair: height_jitter_m must be in [0, 1] m, got {self.height_jitter_m}")
+        if not (np.isfinite(self.pitch_jitter_deg) and 0.0 <= self.pitch_jitter_deg <= 15.0):
+            raise ValueError(f"simulate_pair: pitch_jitter_deg must be in [0, 15], got {self.pitch_jitter_deg}")
+
+    @property
+    def is_default(self) -> bool:
+        return self == OutdoorRealism()
+
+    def meta(self, sensor: str | None, height: float) -> dict:
+        """What a pair's metadata records of the realism (nothing for the default)."""
+        if self.is_default:
+            return {}
+        return {"sensor": sensor, "clutter": self.clutter, "mount_height_m": round(float(height), 4),
+                "pitch_jitter_deg": self.pitch_jitter_deg}
+
+
+class _OutdoorRig:
+    """The sensor, its mount height and its tilts, and the traffic, for one outdoor pair under ``realism``.
+
+    It draws from its own generators (seeded from the pair's seed, apart from the scene, pose and noise streams),
+    so the default realism draws nothing and leaves the pair as it was.
+    """
+
+    def __init__(self, seed: int, realism: OutdoorRealism, lidar: SpinningLidar | None,
+                 scene_for: Callable[[np.random.Generator | None], StreetScene]) -> None:
+        sensor_rng, clutter_rng, jitter_rng = _streams(seed, 20, 3)
+        self.realism, self.jitter_rng = realism, jitter_rng
+        self.sensor = str(sensor_rng.choice(list(LIDAR_MODELS))) if realism.sensor == "random" else realism.sensor
+        self.lidar = lidar_model(self.sensor) if self.sensor is not None else lidar or _default_lidar()
+        self.scene = scene_for(clutter_rng if realism.clutter else None)
+        self.height = self.lidar.mount_height_m
+        if realism.height_jitter_m > 0.0:
+            self.height += jitter_rng.uniform(-realism.height_jitter_m, realism.height_jitter_m)
+        self._clutter_rng = clutter_rng
+
+    def pose(self, s: float, lateral: float) -> np.ndarray:
+        """world_T_sensor at road position ``s``, ``lateral``, tilted by a fresh draw when pitch jitter is on."""
+        T = self.scene.sensor_pose(s, lateral, self.height)
+        limit = np.radians(self.realism.pitch_jitter_deg)
+        if limit > 0.0:
+            tilt = np.eye(4)
+            tilt[:3, :3] = axis_angle_to_matrix(np.array([*self.jitter_rng.uniform(-limit, limit, 2), 0.0]))
+            T = T @ tilt
+        return T
+
+    def traffic_around(self, s: float) -> Traffic | None:
+        return Traffic.random(self._clutter_rng, self.scene, s) if self.realism.clutter else None
+
+    def scan(self, raycaster: o3d.t.geometry.RaycastingScene, world_T_sensor: np.ndarray, rng: np.random.Generator, traffic: Traffic | None,
+             time_s: float) -> np.ndarray:
+        """One scan, with the traffic (if any) where it is at ``time_s``."""
+        movers = make_raycaster(traffic.mesh_at(self.scene, time_s)) if traffic is not None else None
+        return self.lidar.scan(raycaster, world_T_sensor, rng, movers)
+
+
 def _road_interval(scene: StreetScene, s0: float, sign: float, lateral_a: float, lateral_b: float,
                    separation_range_m: tuple[float, float], step: float = 0.5) -> tuple[float, float] | None:
     """Road distances d (from ``s0`` in direction ``sign``) whose straight-line sensor separation lies in range.
@@ -263,9 +348,10 @@ def _road_interval(scene: StreetScene, s0: float, sign: float, lateral_a: float,
 
 
 def _outdoor_pair(seed: int, overlap_range: tuple[float, float], separation_range_m: tuple[float, float],
-                  lidar: SpinningLidar, max_attempts: int) -> SimPair:
+                  lidar: SpinningLidar | None, max_attempts: int, realism: OutdoorRealism) -> SimPair:
     scene_rng, pose_rng, noise_rng = _streams(seed, 2, 3)
-    scene = street_loop(scene_rng)
+    rig = _OutdoorRig(seed, realism, lidar, lambda clutter_rng: street_loop(scene_rng, clutter_rng=clutter_rng))
+    scene = rig.scene
     raycaster = make_raycaster(scene.mesh)
     goal = pose_rng.uniform(*overlap_range)
     radius = OVERLAP_RADIUS_VOXELS * OUTDOOR_VOXEL
@@ -273,15 +359,16 @@ def _outdoor_pair(seed: int, overlap_range: tuple[float, float], separation_rang
         s0 = pose_rng.uniform(0.0, scene.route.length)
         sign = pose_rng.choice([-1.0, 1.0])
         lateral_a, lateral_b = pose_rng.uniform(-1.5, 1.5, 2)
-        world_T_source = scene.sensor_pose(s0, lateral_a)
-        source = lidar.scan(raycaster, world_T_source, noise_rng)
+        world_T_source = rig.pose(s0, lateral_a)
+        traffic = rig.traffic_around(s0)
+        source = rig.scan(raycaster, world_T_source, noise_rng, traffic, 0.0)
         source_voxels = grid_subsample(source, OUTDOOR_VOXEL)
         if len(source_voxels) < MIN_CLOUD_POINTS:
             continue
 
         def render(d: float) -> _Candidate:
-            world_T_target = scene.sensor_pose(s0 + sign * d, lateral_b)
-            target = lidar.scan(raycaster, world_T_target, noise_rng)
+            world_T_target = rig.pose(s0 + sign * d, lateral_b)
+            target = rig.scan(raycaster, world_T_target, noise_rng, traffic, d / DRIVE_SPEED_MPS)
             return _Candidate(target, grid_subsample(target, OUTDOOR_VOXEL),
                               invert_transform(world_T_target) @ world_T_source, d)
 
@@ -294,7 +381,7 @@ def _outdoor_pair(seed: int, overlap_range: tuple[float, float], separation_rang
             meta = {"seed": int(seed), "attempt": attempt, "goal_overlap": round(float(goal), 4),
                     "separation_m": round(float(np.linalg.norm(best.T_target_source[:3, 3])), 4),
                     "route_distance_m": round(float(best.parameter), 4), "voxel_size": OUTDOOR_VOXEL,
-                    **scene.meta}
+                    **scene.meta, **realism.meta(rig.sensor, rig.height)}
             return SimPair(f"sim-outdoor-{seed:08d}", CATEGORIES["outdoor"], source, best.cloud,
                            best.T_target_source, best.overlap, meta)
     raise RuntimeError(f"simulate_pair: outdoor seed {seed}: no pair with overlap in {overlap_range} within "
@@ -309,7 +396,8 @@ def _default_lidar() -> SpinningLidar:
 
 def simulate_pair(kind: str, seed: int, overlap_range: tuple[float, float] = (0.1, 0.9), *,
                   separation_range_m: tuple[float, float] = (0.0, 60.0), frames: int = 5,
-                  lidar: SpinningLidar | None = None, max_attempts: int = 48) -> SimPair:
+                  lidar: SpinningLidar | None = None, max_attempts: int = 48, sensor: str | None = None,
+                  clutter: bool = False, height_jitter_m: float = 0.0, pitch_jitter_deg: float = 0.0) -> SimPair:
     """One pair of ``kind`` 'indoor' (fused RGB-D fragments) or 'outdoor' (LiDAR scans), deterministic from ``seed``.
 
     The overlap goal is drawn uniformly from ``overlap_range``; the returned pair's measured overlap (fraction of
@@ -318,19 +406,27 @@ def simulate_pair(kind: str, seed: int, overlap_range: tuple[float, float] = (0.
     KITTI protocol); indoor fragments fuse ``frames`` depth frames. Viewpoints are drawn again up to ``max_attempts``
     times (cluttered rooms at 10-30 % overlap need up to about 20); attempts are sequential, so a pair found early
     is the same whatever the limit. Raises RuntimeError when no viewpoint gives an overlap in range (narrow ranges
-    far from what the scene allows).
+    far from what the scene allows). Outdoor only, all off by default: ``sensor``, ``clutter``,
+    ``height_jitter_m`` and ``pitch_jitter_deg`` make the scans more like real ones (:class:`OutdoorRealism`;
+    ``sensor`` replaces ``lidar``).
     """
     if kind not in KINDS:
         raise ValueError(f"simulate_pair: kind must be one of {KINDS}, got {kind!r}")
     overlap_range = _check_overlap_range(overlap_range)
     if frames < 1 or max_attempts < 1:
         raise ValueError(f"simulate_pair: frames and max_attempts must be >= 1, got {frames}, {max_attempts}")
+    realism = OutdoorRealism(sensor, bool(clutter), float(height_jitter_m), float(pitch_jitter_deg))
     if kind == "indoor":
+        if not realism.is_default:
+            raise ValueError("simulate_pair: sensor, clutter, height_jitter_m and pitch_jitter_deg apply to outdoor "
+                             "pairs only")
         return _indoor_pair(seed, overlap_range, frames, max_attempts)
+    if sensor is not None and lidar is not None:
+        raise ValueError("simulate_pair: give either lidar (a SpinningLidar) or sensor (a model name), not both")
     lo, hi = (float(v) for v in separation_range_m)
     if not 0.0 <= lo < hi:
         raise ValueError(f"simulate_pair: separation_range_m must satisfy 0 <= lo < hi, got {separation_range_m}")
-    return _outdoor_pair(seed, overlap_range, (lo, hi), lidar or _default_lidar(), max_attempts)
+    return _outdoor_pair(seed, overlap_range, (lo, hi), lidar, max_attempts, realism)
 
 
 def simulate_drive(seed: int, num_scans: int, spacing_m: float = 1.0, *, speed_mps: float = 10.0,

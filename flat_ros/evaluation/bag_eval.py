@@ -159,6 +159,8 @@ class PairRecord:
     rmse_m: float | None = None
     gt_inlier_ratio: float | None = None
     correct: bool = False
+    p_correct: float | None = None   # the registrar's calibrated probability of being right (None: uncalibrated)
+    accepted: bool = False           # ... and the verdict of its default gate (min_p_correct)
 
     def row(self, stages: Sequence[str]) -> dict[str, Any]:
         """A flat CSV row: scalars, one column per timing stage, and both transforms as 16 row-major numbers."""
@@ -186,7 +188,8 @@ def run_pairs(inputs: EvalInputs, pairs: Sequence[Pair], registrar: Registrar, p
             inliers=result.inliers, inlier_ratio=float(result.inlier_ratio),
             inlier_rmse=float(result.inlier_rmse) if np.isfinite(result.inlier_rmse) else None,
             num_correspondences=len(result.correspondences), seconds=float(result.seconds), wall_seconds=wall,
-            timings={k: float(v) for k, v in result.timings.items()}, T_est=T_est.tolist())
+            timings={k: float(v) for k, v in result.timings.items()}, T_est=T_est.tolist(),
+            p_correct=result.p_correct, accepted=bool(result.accepted))
         if inputs.source_poses is not None and inputs.target_poses is not None:
             T_gt = relative_transform(inputs.target_poses[pair.target], inputs.source_poses[pair.source])
             record.T_gt = T_gt.tolist()

@@ -185,10 +185,12 @@ def result_from_reply(reply: NodeReply, method: str, source: CloudFrame, target:
         matches, inliers = Correspondences.empty(), np.zeros(0, dtype=bool)
         warnings.append("the node's ~/correspondences did not arrive in time")
     rmse = reply.number("rmse")
+    p_correct = reply.number("p_correct")   # -1: the node's registrar has no calibration; NaN: not reported
     return RegistrationResult(T_target_source=pose_to_matrix(reply.pose.pose), correspondences=matches,
                               inlier_mask=inliers, inlier_rmse=rmse if rmse >= 0 else float("inf"), timings=timings,
                               device="node", method=method, confidence=reply.number("confidence"),
-                              warnings=warnings, **points)
+                              warnings=warnings, p_correct=p_correct if p_correct >= 0 else None,
+                              accepted=reply.accepted, **points)
 
 
 class Recorder:

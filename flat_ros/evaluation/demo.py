@@ -58,7 +58,7 @@ def ensure_drive_bag(cache_dir: str | Path, drive: DemoDrive) -> tuple[Path, boo
     """The drive's bag in ``cache_dir`` (LiDAR on /points, ground truth on /ground_truth): reused when present,
     else simulated and written. Returns (path, reused). The bag is written next to its final place and moved
     there complete, so an interrupted run never leaves a half bag to reuse."""
-    from flat_ros.commands.make_bag import BagLayout, write_sequence_bag
+    from flat_ros.bags.sequence_bag import BagLayout, write_sequence_bag
     from flat_ros.data.sensors import SpinningLidar
     from flat_ros.data.simulator import simulate_drive
 

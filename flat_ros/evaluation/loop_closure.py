@@ -1,7 +1,8 @@
 """Loop-closure checking: accept or reject candidate pairs, and measure how trustworthy the acceptance is.
 
-A candidate is *accepted* when registration succeeded with confidence >= ``min_confidence`` and at least
-``min_inliers`` inliers. Against ground truth a candidate is a *true loop* when the scans really overlap (overlap
+A candidate is *accepted* when registration succeeded with confidence >= ``min_confidence``, at least
+``min_inliers`` inliers and, when ``min_p_correct`` is set, a calibrated p_correct at least that (a registrar
+without a calibration passes that check). Against ground truth a candidate is a *true loop* when the scans really overlap (overlap
 >= ``min_overlap``, or the ``is_loop`` flag of the candidates file). An accepted candidate counts as a true positive
 only when it is a true loop AND its transform is correct: a wrong transform accepted into a pose graph wrecks the
 map as surely as a false loop, so both are false positives. Recall is over the true loops.
@@ -35,11 +36,13 @@ class AcceptancePolicy:
 
     min_confidence: float = 0.0
     min_inliers: int = 0
+    min_p_correct: float = 0.0
 
     def accepts(self, record: PairRecord) -> bool:
-        """True when the registration succeeded and passes both thresholds."""
+        """True when the registration succeeded and passes every threshold."""
+        calibrated_ok = record.p_correct is None or record.p_correct >= self.min_p_correct
         return (record.status == "ok" and record.confidence >= self.min_confidence
-                and record.inliers >= self.min_inliers)
+                and record.inliers >= self.min_inliers and calibrated_ok)
 
 
 @dataclass
@@ -58,6 +61,7 @@ class LoopDecision:
     overlap: float | None = None
     rre_deg: float | None = None
     rte_m: float | None = None
+    p_correct: float | None = None
 
     @property
     def true_positive(self) -> bool:
@@ -81,7 +85,7 @@ def decide(records: Sequence[PairRecord], policy: AcceptancePolicy, min_overlap:
         accepted = policy.accepts(r)
         reason = r.reason if r.status != "ok" else ("" if accepted else "below the acceptance thresholds")
         decision = LoopDecision(r.target_index, r.source_index, accepted, r.confidence, r.inliers, reason, r.T_est,
-                                overlap=r.overlap, rre_deg=r.rre_deg, rte_m=r.rte_m)
+                                overlap=r.overlap, rre_deg=r.rre_deg, rte_m=r.rte_m, p_correct=r.p_correct)
         if flags is not None and flags[number] is not None:
             decision.true_loop = flags[number]
         elif r.overlap is not None:
@@ -120,15 +124,18 @@ class PrCurve:
     full_precision_recall: float | None
 
 
-def pr_curve(records: Sequence[PairRecord], decisions: Sequence[LoopDecision], policy: AcceptancePolicy) -> PrCurve:
-    """Sweep the confidence threshold over the eligible candidates (registered, enough inliers).
+def pr_curve(records: Sequence[PairRecord], decisions: Sequence[LoopDecision], policy: AcceptancePolicy,
+             score: str = "confidence") -> PrCurve:
+    """Sweep a threshold on ``score`` (``confidence`` or ``p_correct``, a record attribute) over the eligible
+    candidates (registered, enough inliers; with a p_correct for that score).
 
     ``full_precision_threshold`` is the lowest threshold at which no accepted candidate is a false positive (None
     when even the most confident candidate is one); the recall it keeps is reported alongside.
     """
     positives = sum(bool(d.true_loop) for d in decisions)
-    eligible = sorted(((r.confidence, d.good) for r, d in zip(records, decisions)
-                       if r.status == "ok" and r.inliers >= policy.min_inliers), key=lambda item: -item[0])
+    eligible = sorted(((getattr(r, score), d.good) for r, d in zip(records, decisions)
+                       if r.status == "ok" and r.inliers >= policy.min_inliers and getattr(r, score) is not None),
+                      key=lambda item: -item[0])
     thresholds, precision, recall = [], [], []
     tp = fp = 0
     full_threshold, full_recall = None, None
@@ -272,5 +279,11 @@ def check_loops(inputs: EvalInputs, pairs: Sequence[Pair], registrar: Registrar,
         summary["full_precision_recall"] = curve.full_precision_recall
         summary["pr_curve"] = {"confidence": curve.thresholds.tolist(), "precision": curve.precision.tolist(),
                                "recall": curve.recall.tolist()}
+        if any(r.p_correct is not None for r in records):
+            by_p = pr_curve(records, decisions, policy, "p_correct")
+            summary["full_precision_p_correct"] = by_p.full_precision_threshold
+            summary["full_precision_p_correct_recall"] = by_p.full_precision_recall
+            summary["pr_curve_p_correct"] = {"p_correct": by_p.thresholds.tolist(),
+                                             "precision": by_p.precision.tolist(), "recall": by_p.recall.tolist()}
     (out_dir / "loop_summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
     return summary

@@ -36,6 +36,10 @@ FMR_THRESHOLD = 0.05
 SAMPLE_COUNTS = (5000, 2500, 1000, 500, 250)
 #: Official 3DMatch threshold on the information-weighted error (metres, squared in the test).
 OFFICIAL_ERROR_THRESHOLD = 0.2
+#: Edges (degrees) of the bins of the ground-truth rotation angle in the rotation-robustness benchmark.
+ROTATION_BINS_DEG = (0.0, 30.0, 60.0, 90.0, 120.0, 180.0)
+#: Edges (degrees) of the bins of the ground-truth yaw between two LiDAR scans (turns, loops closed the other way).
+YAW_BINS_DEG = (0.0, 30.0, 90.0, 180.0)
 
 
 @dataclass(frozen=True)
@@ -99,6 +103,49 @@ def registration_rmse(T_est: np.ndarray, T_gt: np.ndarray, source: np.ndarray) -
     moved_est = apply_transform(_transform(T_est, "T_est"), points)
     moved_gt = apply_transform(_transform(T_gt, "T_gt"), points)
     return float(np.linalg.norm(moved_est - moved_gt, axis=1).mean())
+
+
+def rotation_angle_deg(T: np.ndarray) -> float:
+    """The angle of the rotation of a transform, in degrees (0 to 180)."""
+    return rotation_error_deg(_transform(T, "T")[:3, :3], np.eye(3))
+
+
+def yaw_deg(T: np.ndarray) -> float:
+    """The magnitude of the heading change about z of a transform, in degrees (0 to 180; z up, as LiDAR scans)."""
+    R = _transform(T, "T")[:3, :3]
+    return float(abs(np.degrees(np.arctan2(R[1, 0], R[0, 0]))))
+
+
+@dataclass(frozen=True)
+class BinRecall:
+    """The cases whose angle falls in [low, high) (the last bin includes its upper edge) and how many succeeded."""
+
+    low: float
+    high: float
+    cases: int
+    successes: int
+
+    @property
+    def recall(self) -> float | None:
+        """The share of successes, None for an empty bin."""
+        return self.successes / self.cases if self.cases else None
+
+
+def recall_by_bin(angles_deg: Sequence[float], successes: Sequence[bool], edges: Sequence[float]) -> list[BinRecall]:
+    """Recall of the cases in each bin of ``edges`` (increasing degrees); angles outside every bin are an error."""
+    angles = np.asarray(angles_deg, dtype=np.float64)
+    ok = np.asarray(successes, dtype=bool)
+    if angles.shape != ok.shape:
+        raise ValueError(f"one success per angle is needed, got {angles.shape} and {ok.shape}")
+    edges = np.asarray(edges, dtype=np.float64)
+    if len(edges) < 2 or np.any(np.diff(edges) <= 0):
+        raise ValueError(f"bin edges must be at least two increasing values, got {edges.tolist()}")
+    outside = (angles < edges[0]) | (angles > edges[-1]) | ~np.isfinite(angles)
+    if outside.any():
+        raise ValueError(f"{int(outside.sum())} angles lie outside the bins {edges[0]:g}-{edges[-1]:g} deg")
+    index = np.minimum(np.searchsorted(edges, angles, side="right") - 1, len(edges) - 2)
+    return [BinRecall(float(edges[i]), float(edges[i + 1]), int(np.sum(index == i)), int(np.sum(ok[index == i])))
+            for i in range(len(edges) - 1)]
 
 
 def correspondence_residuals(source: np.ndarray, target: np.ndarray, T_gt: np.ndarray) -> np.ndarray:

@@ -67,6 +67,7 @@ class FlatOutput:
     corr_target: torch.Tensor             # (C, 3)
     corr_scores: torch.Tensor             # (C,)
     corr_patch: torch.Tensor              # (C,) index into coarse_pairs of each correspondence
+    target_encoding: list[torch.Tensor] | None = None   # the target's encoder stages, reusable for another source
 
 
 class FLAT(nn.Module):
@@ -109,12 +110,24 @@ class FLAT(nn.Module):
                            patch_feats)
 
     def encode_pair(self, source: Pyramid, target: Pyramid, timer: StageTimer | None = None,
-                    runner: PairRunner = SEQUENTIAL) -> tuple[CloudBranch, CloudBranch, CrossGeometry, torch.Tensor]:
+                    runner: PairRunner = SEQUENTIAL, target_encoding: list[torch.Tensor] | None = None
+                    ) -> tuple[CloudBranch, CloudBranch, CrossGeometry, torch.Tensor]:
         """Everything up to the coarse assignment: both branches (with patches), the cross geometry, and the
-        (Ns+1, Ms+1) coarse log assignment. ``runner`` may process the two clouds' halves side by side."""
+        (Ns+1, Ms+1) coarse log assignment. ``runner`` may process the two clouds' halves side by side;
+        ``target_encoding`` (``FlatOutput.target_encoding`` of an earlier pass on the same target pyramid) skips the
+        target's encoder: the encoder sees one cloud at a time, so only the transformer on needs the new source."""
+        return self._encode_pair(source, target, timer, runner, target_encoding)[:4]
+
+    def _encode_pair(self, source: Pyramid, target: Pyramid, timer: StageTimer | None, runner: PairRunner,
+                     target_encoding: list[torch.Tensor] | None
+                     ) -> tuple[CloudBranch, CloudBranch, CrossGeometry, torch.Tensor, list[torch.Tensor]]:
+        """``encode_pair`` and the target's encoder stages."""
         timer = timer or StageTimer(source.points[0].device)
         with timer.stage("encoder"):
-            enc_p, enc_q = runner.both(self._encode, (source,), (target,))
+            if target_encoding is None:
+                enc_p, enc_q = runner.both(self._encode, (source,), (target,))
+            else:
+                enc_p, enc_q = self._encode(source), target_encoding
         with timer.stage("transformer"):
             feats_p, feats_q, geometry = self.transformer(source.points[-1], target.points[-1], enc_p[-1],
                                                           enc_q[-1], runner)
@@ -123,7 +136,7 @@ class FLAT(nn.Module):
         with timer.stage("matching"):
             log_assignment = self.coarse_matcher(feats_p, feats_q, geometry.eigen_features_p,
                                                  geometry.eigen_features_q)
-        return branch_p, branch_q, geometry, log_assignment
+        return branch_p, branch_q, geometry, log_assignment, enc_q
 
     def match_fine(self, branch_p: CloudBranch, branch_q: CloudBranch, coarse_pairs: torch.Tensor
                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -137,14 +150,17 @@ class FLAT(nn.Module):
         return (fine_log, *corr)
 
     def forward(self, source: Pyramid, target: Pyramid, coarse_pairs: torch.Tensor | None = None,
-                timer: StageTimer | None = None, runner: PairRunner = SEQUENTIAL) -> FlatOutput:
+                timer: StageTimer | None = None, runner: PairRunner = SEQUENTIAL,
+                target_encoding: list[torch.Tensor] | None = None) -> FlatOutput:
         """Correspondences for a pair; ``coarse_pairs`` (B, 2) overrides the predicted superpoint matches.
 
         ``timer`` collects the seconds spent in the encoder, transformer, decoder and matching stages; ``runner``
-        may run the per-cloud work of the two clouds concurrently (same results).
+        may run the per-cloud work of the two clouds concurrently (same results); ``target_encoding`` reuses the
+        target's encoder stages of an earlier pass (see ``encode_pair``).
         """
         timer = timer or StageTimer(source.points[0].device)
-        branch_p, branch_q, geometry, log_assignment = self.encode_pair(source, target, timer, runner)
+        branch_p, branch_q, geometry, log_assignment, enc_q = self._encode_pair(source, target, timer, runner,
+                                                                                target_encoding)
         with timer.stage("matching"):
             if coarse_pairs is None:
                 idx_p, idx_q, scores = self.coarse_matcher.select(log_assignment)
@@ -153,4 +169,4 @@ class FLAT(nn.Module):
                 scores = log_assignment[coarse_pairs[:, 0], coarse_pairs[:, 1]].exp().detach()
             fine_log, corr_p, corr_q, corr_scores, corr_patch = self.match_fine(branch_p, branch_q, coarse_pairs)
         return FlatOutput(branch_p, branch_q, geometry, log_assignment, coarse_pairs, scores, fine_log,
-                          corr_p, corr_q, corr_scores, corr_patch)
+                          corr_p, corr_q, corr_scores, corr_patch, enc_q)

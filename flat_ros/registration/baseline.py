@@ -10,7 +10,7 @@ import numpy as np
 import open3d as o3d
 
 from flat_ros.registration.result import Correspondences, RegistrationResult
-from flat_ros.registration.validation import InvalidCloudError, clean_cloud, degeneracy
+from flat_ros.registration.validation import InvalidCloudError, checked_clouds
 
 o3reg = o3d.pipelines.registration
 
@@ -48,15 +48,9 @@ class FpfhRansacRegistrar:
         timings: dict[str, float] = {}
         start = time.perf_counter()
         try:
-            src = clean_cloud(source, "source", self.min_points)
-            tgt = clean_cloud(target, "target", self.min_points)
+            src, tgt = checked_clouds(source, target, self.min_points)
         except InvalidCloudError as error:
             return RegistrationResult.failed(str(error), self.name)
-        for label, cloud in (("source", src), ("target", tgt)):
-            kind = degeneracy(cloud)
-            if kind:
-                return RegistrationResult.failed(f"{label} cloud is degenerate ({kind})", self.name,
-                                                 num_source_points=len(src), num_target_points=len(tgt))
         src_pcd, src_f = self.features(src)
         tgt_pcd, tgt_f = self.features(tgt)
         timings["features"] = time.perf_counter() - start

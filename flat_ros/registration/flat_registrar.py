@@ -17,8 +17,12 @@ from flat_ros.geometry.preprocess import cap_points, preprocess_cloud
 from flat_ros.geometry.pyramid import Pyramid, build_pyramid
 from flat_ros.model.checkpoint import load_weights
 from flat_ros.model.flat import FLAT
+from flat_ros.registration.calibration import (Evidence, checked_min_p_correct, distinct, gather_evidence,
+                                               load_for_weights)
 from flat_ros.registration.estimation import estimate_transform, sequential_estimates
-from flat_ros.registration.heading_search import FitScorer, HeadingSearch, rotated_pyramid, yaw_rotation
+from flat_ros.registration.heading_search import (Deadline, FitScorer, HeadingSearch, SearchProgress,
+                                                  checked_time_budget, rotated_pyramid, time_budget_from_config,
+                                                  yaw_rotation)
 from flat_ros.registration.refine import refine, verification_settings
 from flat_ros.registration.result import Correspondences, RefinementInfo, RegistrationResult
 from flat_ros.registration.validation import InvalidCloudError, clean_cloud, degeneracy
@@ -78,11 +82,35 @@ class _Estimate:
     patch: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     hypothesis: int = 0   # 0: the best RANSAC consensus of its heading's matches, k: the (k+1)-th (sequential)
     scale: float = 1.0    # the scale both clouds were shown to the network at (heading search)
+    predicted_overlap: float = 0.0   # the overlap head's mean score over the source superpoints of its view
 
     @classmethod
     def failed(cls, reason: str, heading_deg: float, warnings: list[str] | None = None) -> _Estimate:
         """A heading whose estimation (and refinement from the initial guess) failed."""
         return cls(heading_deg, list(warnings or []), reason)
+
+
+@dataclass
+class _Matches:
+    """One network pass: the correspondences and their patch indices, the target's encoder stages (reusable for
+    another view of the source at the same scale) and the overlap head's mean score over the source superpoints."""
+
+    corr: Correspondences
+    patch: np.ndarray
+    target_encoding: list[torch.Tensor] | None
+    predicted_overlap: float
+
+
+@dataclass
+class _Hypothesis:
+    """A RANSAC estimate the heading search may refine: the pass it came from, the estimate (transform, inlier
+    mask, RMSE), the view (heading, scale) and its rank among that view's hypotheses."""
+
+    matches: _Matches
+    estimate: tuple[np.ndarray, np.ndarray, float]
+    heading_deg: float
+    index: int
+    scale: float
 
 
 class FlatRegistrar:
@@ -92,11 +120,14 @@ class FlatRegistrar:
 
     def __init__(self, preset: str = "indoor", weights: str | Path | None = None, device: str = "auto",
                  refine: str | None = None, overrides: dict[str, Any] | None = None, seed: int = 0,
-                 parallel_clouds: bool | None = None) -> None:
+                 parallel_clouds: bool | None = None, time_budget_s: float | None | str = "preset") -> None:
         """``refine``: the ICP refinement (None = the preset's ``refinement.method``). ``parallel_clouds``: process
         the two clouds side by side on two CPU threads, PyTorch's intra-op threads set to one meanwhile (same
-        results; None = on a CPU device with at least two usable cores)."""
+        results; None = on a CPU device with at least two usable cores). ``time_budget_s``: seconds per pair after
+        which the heading search adds no candidate ("preset": the preset's ``time_budget_s``; None: no limit)."""
         self.cfg = load_config(preset, overrides)
+        self.time_budget_s = (time_budget_from_config(self.cfg) if time_budget_s == "preset"
+                              else checked_time_budget(time_budget_s))
         if refine is None:
             refine = str(config_value(self.cfg["refinement"], "refinement", "method"))
         if refine not in REFINE_METHODS:
@@ -120,6 +151,12 @@ class FlatRegistrar:
         else:
             LOG.warning("flat_ros: %s (preset %s)", UNTRAINED_WARNING, self.cfg["preset"])
         self.model.to(self.torch_device).eval()
+        self.calibration, self.calibration_warning = load_for_weights(path)
+        if self.calibration_warning:
+            LOG.warning("flat_ros: %s", self.calibration_warning)
+        preset_gate = checked_min_p_correct(self.cfg.get("min_p_correct"))
+        self.min_p_correct = (preset_gate if preset_gate is not None or self.calibration is None
+                              else self.calibration.min_p_correct)
 
     @property
     def trained(self) -> bool:
@@ -176,35 +213,40 @@ class FlatRegistrar:
         return result
 
     def _matches(self, pyr_src: Pyramid, pyr_tgt: Pyramid, timer: StageTimer, heading_deg: float = 0.0,
-                 scale: float = 1.0) -> tuple[Correspondences, np.ndarray]:
+                 scale: float = 1.0, target_encoding: list[torch.Tensor] | None = None) -> _Matches:
         """The network's correspondences and their patch indices, the source seen turned by ``heading_deg`` about
-        z, of pyramids scaled by ``scale``; the matches mapped back into the frames and units as given."""
+        z, of pyramids scaled by ``scale``; the matches mapped back into the frames and units as given.
+        ``target_encoding``: the target's encoder stages from an earlier pass on ``pyr_tgt`` (not recomputed)."""
         source_pyramid = pyr_src
         rotation = None
         if heading_deg:
             rotation = yaw_rotation(heading_deg)
             source_pyramid = rotated_pyramid(pyr_src, rotation)
         with torch.inference_mode(), intra_op_threads(1 if self.runner.parallel else None):
-            output = self.model(source_pyramid, pyr_tgt, timer=timer, runner=self.runner)
+            output = self.model(source_pyramid, pyr_tgt, timer=timer, runner=self.runner,
+                                target_encoding=target_encoding)
         matched_source = output.corr_source.double().cpu().numpy()
         if rotation is not None:
             matched_source = matched_source @ rotation   # row vectors: turned = p R^T, so p = turned R
         corr = Correspondences(matched_source / scale, output.corr_target.double().cpu().numpy() / scale,
                                output.corr_scores.double().cpu().numpy())
-        return corr, output.corr_patch.cpu().numpy()
+        overlap = float(output.source.superpoint_overlap.mean()) if len(output.source.superpoint_overlap) else 0.0
+        return _Matches(corr, output.corr_patch.cpu().numpy(), output.target_encoding, overlap)
 
     def _estimate(self, src: np.ndarray, tgt: np.ndarray, pyr_src: Pyramid, pyr_tgt: Pyramid,
-                  initial_guess: np.ndarray | None, timer: StageTimer) -> _Estimate:
-        """The network, robust estimation and refinement of the pair as given."""
-        corr, patch = self._matches(pyr_src, pyr_tgt, timer)
+                  initial_guess: np.ndarray | None, timer: StageTimer) -> tuple[_Estimate, _Matches]:
+        """The network, robust estimation and refinement of the pair as given, and the network's matches (the
+        heading search draws further hypotheses from them and reuses the target's encoding)."""
+        matches = self._matches(pyr_src, pyr_tgt, timer)
         with timer.stage("estimation"):
-            estimate = estimate_transform(corr, patch, self.cfg["estimation"], seed=self.seed)
-        return self._finish(src, tgt, corr, patch, estimate, initial_guess, timer)
+            estimate = estimate_transform(matches.corr, matches.patch, self.cfg["estimation"], seed=self.seed)
+        return self._finish(src, tgt, matches, estimate, initial_guess, timer), matches
 
-    def _finish(self, src: np.ndarray, tgt: np.ndarray, corr: Correspondences, patch: np.ndarray,
+    def _finish(self, src: np.ndarray, tgt: np.ndarray, matches: _Matches,
                 estimate: tuple[np.ndarray, np.ndarray, float] | None, initial_guess: np.ndarray | None,
                 timer: StageTimer, heading_deg: float = 0.0, hypothesis: int = 0, scale: float = 1.0) -> _Estimate:
         """One estimate refined (or, when it failed, ICP from the initial guess) and scored."""
+        corr, patch = matches.corr, matches.patch
         if estimate is None and (initial_guess is None or self.refine_method == "none"):
             return _Estimate.failed(f"estimation failed: {len(corr)} correspondences, too few consistent",
                                     heading_deg)
@@ -221,8 +263,8 @@ class FlatRegistrar:
         if self.refine_method != "none":
             with timer.stage("refinement"):
                 try:
-                    matches = None if estimate is None else (corr.source, corr.target)
-                    refinement = refine(src, tgt, T_learned, self.refine_method, self.cfg["refinement"], matches)
+                    pairs = None if estimate is None else (corr.source, corr.target)
+                    refinement = refine(src, tgt, T_learned, self.refine_method, self.cfg["refinement"], pairs)
                 except ValueError as error:   # a failed ICP must not cost the learned estimate
                     warnings.append(f"refinement failed, the learned estimate is kept: {error}")
             if refinement is not None:
@@ -236,23 +278,33 @@ class FlatRegistrar:
         inliers = int(inlier_mask.sum())
         confidence = float(inliers / max(len(corr), 1)) * min(1.0, inliers / 50.0)
         return _Estimate(heading_deg, warnings, "", corr, inlier_mask, inlier_rmse, T_learned, T_final, refinement,
-                         confidence, patch, hypothesis, scale)
+                         confidence, patch, hypothesis, scale, matches.predicted_overlap)
 
-    def _candidates(self, first: _Estimate, src: np.ndarray, tgt: np.ndarray, pyr_src: Pyramid, pyr_tgt: Pyramid,
-                    timer: StageTimer, notes: list[str]) -> Iterator[_Estimate]:
-        """What the heading search weighs against the first estimate: the further RANSAC hypotheses of its
-        matches, then up to ``hypotheses`` of each other view's (turned source, scaled clouds). None starts from
-        the initial guess: the first estimate already did when its learned estimate failed. A scale whose clouds
-        cannot be prepared (too many superpoints) is skipped, and ``notes`` says so."""
+    def _hypotheses(self, first: _Estimate, first_matches: _Matches, src: np.ndarray, tgt: np.ndarray,
+                    pyr_src: Pyramid, pyr_tgt: Pyramid, timer: StageTimer, notes: list[str], deadline: Deadline,
+                    progress: SearchProgress) -> Iterator[_Hypothesis]:
+        """What the heading search weighs against the first estimate, lazily: the further RANSAC hypotheses of its
+        matches, then up to ``hypotheses`` of each other view's (turned source, scaled clouds); no further network
+        pass or RANSAC once ``deadline`` has passed (``progress`` says so). The target's encoding at each scale is
+        computed once and shared by every turn of the source. None starts from the initial guess: the first
+        estimate already did when its learned estimate failed. A scale whose clouds cannot be prepared (too many
+        superpoints) is skipped, and ``notes`` says so."""
         count = self.heading_search.hypotheses
         cfg = self.cfg["estimation"]
-        if not first.failure and first.inlier_mask.any():
+        if not first.failure and first.inlier_mask.any() and count > 1:
+            if deadline.spent():
+                progress.stopped_by_budget = True
+                return
             with timer.stage("estimation"):
                 further = sequential_estimates(first.corr, first.patch, cfg, count - 1, [first.T_learned], self.seed)
             for k, estimate in enumerate(further, start=1):
-                yield self._finish(src, tgt, first.corr, first.patch, estimate, None, timer, 0.0, k)
+                yield _Hypothesis(first_matches, estimate, 0.0, k, 1.0)
         pyramids = {1.0: (pyr_src, pyr_tgt)}
+        encodings = {1.0: first_matches.target_encoding}
         for scale, angle in self.heading_search.views():
+            if deadline.spent():
+                progress.stopped_by_budget = True
+                return
             if scale not in pyramids:
                 try:
                     with timer.stage("heading_search"):
@@ -263,32 +315,64 @@ class FlatRegistrar:
                     notes.append(f"heading search: scale {scale:g} skipped: {error}")
             if pyramids[scale] is None:
                 continue
-            corr, patch = self._matches(*pyramids[scale], timer, angle, scale)
+            matches = self._matches(*pyramids[scale], timer, angle, scale, encodings.get(scale))
+            encodings[scale] = matches.target_encoding
+            progress.views_run += 1
+            if deadline.spent():
+                progress.stopped_by_budget = True
+                return
             with timer.stage("estimation"):
-                estimates = sequential_estimates(corr, patch, cfg, count, seed=self.seed)
+                estimates = sequential_estimates(matches.corr, matches.patch, cfg, count, seed=self.seed)
             for k, estimate in enumerate(estimates):
-                yield self._finish(src, tgt, corr, patch, estimate, None, timer, angle, k, scale)
+                yield _Hypothesis(matches, estimate, angle, k, scale)
 
-    def _search_headings(self, first: _Estimate, src: np.ndarray, tgt: np.ndarray, pyr_src: Pyramid,
-                         pyr_tgt: Pyramid, timer: StageTimer) -> _Estimate:
+    def _search_headings(self, first: _Estimate, first_matches: _Matches, src: np.ndarray, tgt: np.ndarray,
+                         pyr_src: Pyramid, pyr_tgt: Pyramid, timer: StageTimer, deadline: Deadline
+                         ) -> tuple[_Estimate, SearchProgress, list[np.ndarray]]:
         """The first estimate, or the candidate that fits the clouds best when it beats the first by the preset's
-        ``min_fit_gain`` (any that succeeds when the first failed); see :mod:`heading_search`."""
+        ``min_fit_gain`` (any that succeeds when the first failed), and how far the search got; see
+        :mod:`heading_search`. A hypothesis is refined only if it could win: its fit at ICP's correspondence
+        distance (the farthest ICP looks) must beat the fit to beat. Once ``deadline`` has passed no candidate is
+        added and the best so far is kept. The third value lists the final transforms of every answer weighed
+        (the first estimate's included), from which the calibration's runner-up is drawn."""
         search = self.heading_search
+        progress = SearchProgress(views_total=1 + len(search.views()), views_run=1)
         with timer.stage("heading_search"):
             scorer = FitScorer(pyr_src.points[0].cpu().numpy(), pyr_tgt.points[0].cpu().numpy(), search.fit_radius)
             first_fit = None if first.failure else scorer.fit(first.T_final)
+        reach = (float(self.cfg["refinement"]["max_correspondence_distance"]) if self.refine_method != "none"
+                 else search.fit_radius)
         best, best_fit = None, -1.0
         notes: list[str] = []
-        for candidate in self._candidates(first, src, tgt, pyr_src, pyr_tgt, timer, notes):
+        answers = [] if first.failure else [first.T_final]
+        for hypothesis in self._hypotheses(first, first_matches, src, tgt, pyr_src, pyr_tgt, timer, notes, deadline,
+                                           progress):
+            if deadline.spent():
+                progress.stopped_by_budget = True
+                break
+            to_beat = max(best_fit, -1.0 if first_fit is None else first_fit + search.min_fit_gain)
+            with timer.stage("heading_search"):
+                loosest_fit = scorer.fit(hypothesis.estimate[0], max(reach, search.fit_radius))
+            if loosest_fit <= to_beat:
+                progress.candidates_pruned += 1
+                continue
+            candidate = self._finish(src, tgt, hypothesis.matches, hypothesis.estimate, None, timer,
+                                     hypothesis.heading_deg, hypothesis.index, hypothesis.scale)
             if candidate.failure:
                 continue
+            progress.candidates_scored += 1
+            answers.append(candidate.T_final)
             with timer.stage("heading_search"):
                 fit = scorer.fit(candidate.T_final)
             if fit > best_fit:
                 best, best_fit = candidate, fit
+        if progress.stopped_by_budget:
+            notes.append(f"time budget of {deadline.budget_s:g} s spent ({deadline.elapsed():.2f} s): the heading "
+                         f"search stopped after {progress.views_run} of {progress.views_total} network views and "
+                         "returns the best answer found so far")
         if best is None or (first_fit is not None and best_fit <= first_fit + search.min_fit_gain):
             first.warnings += notes
-            return first
+            return first, progress, answers
         straight = "failed" if first_fit is None else (f"confidence {first.confidence:.4f}, fit {first_fit:.3f}")
         which = (f"the source turned {best.heading_deg:g} deg about z" if best.heading_deg
                  else "the source at its own heading")
@@ -298,7 +382,28 @@ class FlatRegistrar:
                                 f"{best_fit:.3f} of it within {search.fit_radius:g} m; the first estimate "
                                 f"({straight}) is replaced")
         best.warnings += notes
-        return best
+        return best, progress, answers
+
+    def _evidence(self, chosen: _Estimate, answers: list[np.ndarray], result: RegistrationResult,
+                  pyr_src: Pyramid, pyr_tgt: Pyramid, timer: StageTimer) -> Evidence:
+        """The calibration's evidence for the chosen answer (:mod:`flat_ros.registration.calibration`): its fit at
+        half the input voxel, and the runner-up's among the other answers weighed and the next RANSAC hypothesis
+        of its matches (one more RANSAC, no refinement)."""
+        voxel = float(self.cfg["preprocessing"]["voxel_size"])
+        with timer.stage("calibration"):
+            scorer = FitScorer(pyr_src.points[0].cpu().numpy(), pyr_tgt.points[0].cpu().numpy(), 0.5 * voxel)
+            rivals = [T for T in answers if distinct(T, chosen.T_final, voxel)]
+            if chosen.inlier_mask.any():
+                rivals += [estimate[0] for estimate in sequential_estimates(
+                    chosen.corr, chosen.patch, self.cfg["estimation"], 1, [chosen.T_learned], self.seed)
+                           if distinct(estimate[0], chosen.T_final, voxel)]
+            fit = scorer.fit(chosen.T_final)
+            runner_up = max((scorer.fit(T) for T in rivals), default=0.0)
+            refinement = chosen.refinement
+            return gather_evidence(result.inliers, result.inlier_ratio, fit, runner_up,
+                                   0.0 if refinement is None else refinement.translation_change,
+                                   0.0 if refinement is None else refinement.rotation_change_deg,
+                                   chosen.predicted_overlap, result.covariance, voxel)
 
     def register(self, source: np.ndarray, target: np.ndarray,
                  initial_guess: np.ndarray | None = None) -> RegistrationResult:
@@ -307,8 +412,10 @@ class FlatRegistrar:
         FLAT is global and ignores ``initial_guess`` unless the learned estimate fails and a refinement is
         configured: ICP then starts from the guess (and the result says so in ``warnings``). With the preset's
         heading search (outdoor), a failed or doubtful estimate is retried with the source turned about z
-        (:mod:`flat_ros.registration.heading_search`; ``source_heading_deg`` reports the turn kept).
+        (:mod:`flat_ros.registration.heading_search`; ``source_heading_deg`` reports the turn kept), within the
+        time budget (``time_budget_s``; ``result.heading_search`` says how far the search got).
         """
+        deadline = Deadline(self.time_budget_s)
         timer = StageTimer(self.torch_device)
         warnings = [] if self.trained else [UNTRAINED_WARNING]
         source_warnings: list[str] = []
@@ -321,20 +428,33 @@ class FlatRegistrar:
             return self._failure(str(error), timer, warnings + source_warnings + target_warnings,
                                  _num_rows(source), _num_rows(target))
         warnings += source_warnings + target_warnings
-        first = self._estimate(src, tgt, pyr_src, pyr_tgt, initial_guess, timer)
-        chosen = first
+        first, first_matches = self._estimate(src, tgt, pyr_src, pyr_tgt, initial_guess, timer)
+        chosen, progress, answers = first, None, []
         if self.heading_search.wanted(None if first.failure else first.confidence):
-            chosen = self._search_headings(first, src, tgt, pyr_src, pyr_tgt, timer)
+            chosen, progress, answers = self._search_headings(first, first_matches, src, tgt, pyr_src, pyr_tgt,
+                                                              timer, deadline)
         warnings += chosen.warnings
         if chosen.failure:
-            return self._failure(chosen.failure, timer, warnings, len(src), len(tgt))
-        refinement = chosen.refinement
-        result = RegistrationResult(
-            T_target_source=chosen.T_final, correspondences=chosen.corr, inlier_mask=chosen.inlier_mask,
-            inlier_rmse=chosen.inlier_rmse, timings=dict(timer.seconds), device=self.device, method=self.name,
-            success=True, confidence=chosen.confidence, T_learned=chosen.T_learned, refinement=refinement,
-            num_source_points=len(src), num_target_points=len(tgt), warnings=warnings,
-            source_heading_deg=chosen.heading_deg, input_scale=chosen.scale)
-        if refinement is not None:
-            result.covariance = refinement.covariance
+            result = self._failure(chosen.failure, timer, warnings, len(src), len(tgt))
+        else:
+            result = RegistrationResult(
+                T_target_source=chosen.T_final, correspondences=chosen.corr, inlier_mask=chosen.inlier_mask,
+                inlier_rmse=chosen.inlier_rmse, timings=dict(timer.seconds), device=self.device, method=self.name,
+                success=True, confidence=chosen.confidence, T_learned=chosen.T_learned, refinement=chosen.refinement,
+                num_source_points=len(src), num_target_points=len(tgt), warnings=warnings,
+                source_heading_deg=chosen.heading_deg, input_scale=chosen.scale)
+            if chosen.refinement is not None:
+                result.covariance = chosen.refinement.covariance
+            evidence = self._evidence(chosen, answers, result, pyr_src, pyr_tgt, timer)
+            result.timings = dict(timer.seconds)
+            result.evidence = evidence.as_dict()
+            if self.calibration is not None:
+                result.p_correct = self.calibration.p_correct(evidence)
+            elif self.calibration_warning:
+                result.warnings.append(self.calibration_warning)
+        result.min_p_correct = self.min_p_correct
+        result.accepted = result.success and (result.p_correct is None or self.min_p_correct is None
+                                              or result.p_correct >= self.min_p_correct)
+        result.time_budget_s = self.time_budget_s
+        result.heading_search = None if progress is None else progress.as_dict()
         return result

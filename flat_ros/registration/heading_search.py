@@ -35,7 +35,8 @@ before estimation, so every candidate is estimated and refined on the clouds as 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import time
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -46,6 +47,8 @@ from flat_ros.geometry.pyramid import Pyramid
 from flat_ros.geometry.transforms import apply_transform
 
 SECTION = "heading_search"
+#: The preset key of the latency budget per pair (seconds, search included).
+BUDGET_KEY = "time_budget_s"
 #: Most RANSAC hypotheses per heading (each costs a RANSAC and an ICP).
 MAX_HYPOTHESES = 10
 #: Input scales allowed: beyond them the network would see a grid far from any it is trained on (the outdoor
@@ -160,9 +163,62 @@ class FitScorer:
         self.tree = cKDTree(np.asarray(target, dtype=np.float64))
         self.radius = float(radius)
 
-    def fit(self, T: np.ndarray) -> float:
-        """Fraction of source points with a target point closer than the radius under ``T``."""
+    def fit(self, T: np.ndarray, radius: float | None = None) -> float:
+        """Fraction of source points with a target point closer than ``radius`` (default: the scorer's) under ``T``."""
         if not len(self.source):
             return 0.0
-        distance, _ = self.tree.query(apply_transform(T, self.source), k=1, distance_upper_bound=self.radius)
-        return float(np.mean(distance < self.radius))
+        radius = self.radius if radius is None else float(radius)
+        distance, _ = self.tree.query(apply_transform(T, self.source), k=1, distance_upper_bound=radius)
+        return float(np.mean(distance < radius))
+
+
+def time_budget_from_config(cfg: dict[str, Any]) -> float | None:
+    """The preset's ``time_budget_s`` (seconds per pair, search included; None or absent: no limit), checked."""
+    return checked_time_budget(cfg.get(BUDGET_KEY))
+
+
+def checked_time_budget(value: Any) -> float | None:
+    """``value`` as a budget in seconds (None: no limit), or a ValueError naming the problem."""
+    if value is None:
+        return None
+    try:
+        budget = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{BUDGET_KEY} must be a number of seconds or null, got {value!r}") from None
+    if isinstance(value, bool) or not (math.isfinite(budget) and budget >= 0.0):
+        raise ValueError(f"{BUDGET_KEY} must be a finite number of seconds >= 0 (null: no limit), got {value!r}")
+    return budget
+
+
+@dataclass
+class Deadline:
+    """The latency budget of one registration, started when the registration starts: the heading search adds no
+    candidate (network pass, RANSAC hypothesis or refinement) once it is spent, so a pair takes at most the budget
+    plus the one stage that was running when it ran out."""
+
+    budget_s: float | None
+    start: float = field(default_factory=time.perf_counter)
+
+    def elapsed(self) -> float:
+        """Seconds since the registration started."""
+        return time.perf_counter() - self.start
+
+    def spent(self) -> bool:
+        """True once the budget is used up (never without a budget)."""
+        return self.budget_s is not None and self.elapsed() >= self.budget_s
+
+
+@dataclass
+class SearchProgress:
+    """How far the heading search got: the network views run of those planned, the candidates refined and scored,
+    those left unrefined because even their loosest fit could not win, and whether the time budget stopped it."""
+
+    views_total: int
+    views_run: int = 0
+    candidates_scored: int = 0
+    candidates_pruned: int = 0
+    stopped_by_budget: bool = False
+
+    def as_dict(self) -> dict[str, int | bool]:
+        """Plain values, for the result's JSON."""
+        return asdict(self)

@@ -15,7 +15,7 @@ import numpy as np
 from flat_ros.config import load_config
 from flat_ros.registration.refine import refine
 from flat_ros.registration.result import Correspondences, RegistrationResult
-from flat_ros.registration.validation import InvalidCloudError, clean_cloud, degeneracy
+from flat_ros.registration.validation import checked_clouds
 
 
 class IcpRegistrar:
@@ -35,12 +35,7 @@ class IcpRegistrar:
         """Estimate T_target_source by ICP from ``initial_guess`` (identity when None)."""
         start = time.perf_counter()
         try:
-            src = clean_cloud(source, "source", self.min_points)
-            tgt = clean_cloud(target, "target", self.min_points)
-            for label, cloud in (("source", src), ("target", tgt)):
-                kind = degeneracy(cloud)
-                if kind:
-                    raise InvalidCloudError("degenerate", f"{label} cloud is degenerate ({kind})")
+            src, tgt = checked_clouds(source, target, self.min_points)
             info = refine(src, tgt, np.eye(4) if initial_guess is None else initial_guess, "open3d",
                           self.settings)
         except ValueError as error:     # InvalidCloudError included: bad clouds, or too few points for ICP

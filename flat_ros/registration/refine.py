@@ -74,9 +74,14 @@ def _orthonormalised(T: np.ndarray) -> np.ndarray:
     return out
 
 
-def _downsample(points: np.ndarray, voxel_size: float, with_normals: bool) -> o3d.geometry.PointCloud:
-    """Voxel-downsampled open3d cloud, with normals when asked."""
+def _downsample(points: np.ndarray, voxel_size: float, with_normals: bool,
+                max_points: int | None = None) -> o3d.geometry.PointCloud:
+    """Voxel-downsampled open3d cloud, at most ``max_points`` of its points (a seeded random subset, so that a huge
+    cloud cannot make ICP take minutes), with normals when asked."""
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(voxel_size)
+    if max_points is not None and len(cloud.points) > max_points:
+        keep = np.random.default_rng(0).choice(len(cloud.points), size=max_points, replace=False)
+        cloud = cloud.select_by_index(np.sort(keep).tolist())
     if with_normals:
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=NORMAL_RADIUS_VOXELS * voxel_size,
                                                                     max_nn=NORMAL_MAX_NEIGHBOURS))
@@ -182,13 +187,24 @@ def _support(source: np.ndarray, target: np.ndarray, T: np.ndarray, radius: floa
     return int(np.count_nonzero(np.linalg.norm(apply_transform(T, source) - target, axis=1) < radius))
 
 
+def _max_points(cfg: dict[str, Any]) -> int | None:
+    """The optional ``refinement.max_points`` (points per cloud after ICP's voxels; absent or null: no cap)."""
+    value = cfg.get("max_points")
+    if value is None:
+        return None
+    if isinstance(value, bool) or not float(value).is_integer() or int(value) < MIN_POINTS:
+        raise ValueError(f"{SECTION}.max_points must be an integer >= {MIN_POINTS} or null, got {value!r}")
+    return int(value)
+
+
 def refine(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, method: str,
            cfg: dict[str, Any], matches: tuple[np.ndarray, np.ndarray] | None = None) -> RefinementInfo:
     """Refine T_target_source from ``T_init`` with ICP ``method`` ('kiss_icp' or 'open3d').
 
     ``cfg`` is the preset's ``refinement`` section (keys ``max_correspondence_distance``, ``voxel_size``,
     ``max_iterations``, ``open3d_variant``, ``kiss_max_points_per_voxel``, ``kiss_convergence_criterion``,
-    ``verify``, ``verify_support_radius``, ``verify_min_support``). ``matches`` (source points, target points,
+    ``verify``, ``verify_support_radius``, ``verify_min_support``; optional ``max_points``: each cloud is capped
+    at that many points after the voxels). ``matches`` (source points, target points,
     each (n, 3)) are the correspondences ``T_init`` was estimated from, for the support check of verification.
     Raises ValueError for an unknown method, a non-rigid T_init, clouds with too few finite points, or an ICP that
     diverged (a non-rigid result, or one that leaves no source point within a voxel of the target). A T_init
@@ -205,8 +221,9 @@ def refine(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, method: s
     if not voxel_size > 0 or not max_distance > 0:
         raise ValueError(f"refinement needs voxel_size > 0 and max_correspondence_distance > 0, got "
                          f"{voxel_size} and {max_distance}")
-    source_down = _downsample(clean_cloud(source, "source", MIN_POINTS), voxel_size, with_normals=False)
-    target_down = _downsample(clean_cloud(target, "target", MIN_POINTS), voxel_size, with_normals=True)
+    max_points = _max_points(cfg)
+    source_down = _downsample(clean_cloud(source, "source", MIN_POINTS), voxel_size, False, max_points)
+    target_down = _downsample(clean_cloud(target, "target", MIN_POINTS), voxel_size, True, max_points)
     for name, cloud in (("source", source_down), ("target", target_down)):
         if len(cloud.points) < MIN_POINTS:
             raise ValueError(f"{name} cloud has {len(cloud.points)} points after {voxel_size} m voxels, "

@@ -86,7 +86,12 @@ class RegistrationResult:
     ``source_heading_deg`` is the turn about z the network saw the source at: 0 unless FLAT's heading search
     replaced the estimate (:mod:`flat_ros.registration.heading_search`), and ``input_scale`` the scale both clouds
     were shown to the network at (1 unless the search kept a scaled view); the transform is always of the clouds
-    as given.
+    as given. ``time_budget_s`` is the latency budget the registrar ran under (None: none) and ``heading_search``,
+    when the search ran, how far it got (``views_run`` of ``views_total`` network views, candidates scored and
+    pruned, ``stopped_by_budget``; None when it did not run). ``p_correct`` is the calibrated probability that the
+    answer meets the preset's success criterion (:mod:`flat_ros.registration.calibration`; 0 for a failure, None
+    when the registrar has no calibration), ``evidence`` the features it was computed from, and ``accepted`` the
+    verdict of the default gate: success and ``p_correct >= min_p_correct`` (success alone without a calibration).
     """
 
     T_target_source: np.ndarray
@@ -107,6 +112,12 @@ class RegistrationResult:
     warnings: list[str] = field(default_factory=list)
     source_heading_deg: float = 0.0
     input_scale: float = 1.0
+    time_budget_s: float | None = None
+    heading_search: dict[str, int | bool] | None = None
+    p_correct: float | None = None
+    accepted: bool = False
+    min_p_correct: float | None = None
+    evidence: dict[str, float] | None = None
 
     @property
     def inliers(self) -> int:
@@ -135,7 +146,7 @@ class RegistrationResult:
         """A result that carries no estimate: identity transform, no correspondences, maximal covariance."""
         return cls(T_target_source=np.eye(4), correspondences=Correspondences.empty(),
                    inlier_mask=np.zeros((0,), dtype=bool), inlier_rmse=float("inf"), timings=dict(timings or {}),
-                   device=device, method=method, success=False, reason=reason, confidence=0.0,
+                   device=device, method=method, success=False, reason=reason, confidence=0.0, p_correct=0.0,
                    num_source_points=num_source_points, num_target_points=num_target_points)
 
     def to_dict(self) -> dict[str, Any]:
@@ -159,6 +170,12 @@ class RegistrationResult:
             "warnings": list(self.warnings),
             "source_heading_deg": self.source_heading_deg,
             "input_scale": self.input_scale,
+            "p_correct": self.p_correct,
+            "accepted": self.accepted,
+            "min_p_correct": self.min_p_correct,
+            "evidence": None if self.evidence is None else dict(self.evidence),
+            "time_budget_s": self.time_budget_s,
+            "heading_search": None if self.heading_search is None else dict(self.heading_search),
         }
         if self.T_learned is not None:
             out["T_learned"] = np.asarray(self.T_learned, dtype=float).tolist()

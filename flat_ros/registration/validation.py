@@ -34,6 +34,17 @@ def clean_cloud(points: np.ndarray, name: str, min_points: int) -> np.ndarray:
     return arr
 
 
+def checked_clouds(source: np.ndarray, target: np.ndarray, min_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Both clouds of a pair through ``clean_cloud``, then refused when degenerate: the checks every classical
+    registrar runs before any work; InvalidCloudError names the cloud and the problem."""
+    clouds = clean_cloud(source, "source", min_points), clean_cloud(target, "target", min_points)
+    for label, cloud in zip(("source", "target"), clouds):
+        kind = degeneracy(cloud)
+        if kind:
+            raise InvalidCloudError("degenerate", f"{label} cloud is degenerate ({kind})")
+    return clouds
+
+
 def degeneracy(points: np.ndarray) -> str:
     """Classify the cloud's spread: 'point', 'line', 'plane' or '' (well spread), from its covariance spectrum.
 

@@ -38,6 +38,7 @@ from flat_ros.quality import QualityReport, VerdictTally, assess, publishable_co
 from flat_ros.registration.factory import build_registrar
 from flat_ros.registration.result import Registrar, RegistrationResult
 from flat_ros.ros import messages, parameters
+from flat_ros.ros.input_health import InputHealth
 
 LOG_THROTTLE_S = 10.0
 HARDWARE_ID = "flat_ros"
@@ -177,6 +178,7 @@ class RegistrationNode(Node):
         self._input_group = MutuallyExclusiveCallbackGroup()
         self._inference_group = MutuallyExclusiveCallbackGroup()
         self._control_group = MutuallyExclusiveCallbackGroup()
+        self.input_health = InputHealth(float(self._values["input_silence_timeout"]))
         self._make_inputs()
         self._make_outputs(mode)
         self._wake = self.create_guard_condition(self._work, callback_group=self._inference_group)
@@ -203,11 +205,13 @@ class RegistrationNode(Node):
             topic = f"~/{role}"
             qos = QoSProfile(**{k: getattr(qos_profile_sensor_data, k)
                                 for k in ("history", "depth", "reliability", "durability")})
-            events = SubscriptionEventCallbacks(incompatible_qos=functools.partial(self._on_incompatible_qos, role))
+            events = SubscriptionEventCallbacks(incompatible_qos=functools.partial(self._on_incompatible_qos, role),
+                                                message_lost=functools.partial(self._on_message_lost, role))
             self.subscriptions_by_role[role] = self.create_subscription(
                 PointCloud2, topic, functools.partial(self._on_cloud, role), qos,
                 callback_group=self._input_group, event_callbacks=events,
                 qos_overriding_options=QoSOverridingOptions(INPUT_QOS_POLICIES))
+            self.input_health.watch(role, self.subscriptions_by_role[role].topic_name)
 
     def _make_outputs(self, mode: str) -> None:
         def publisher(msg_type: type, topic: str) -> Any:
@@ -255,6 +259,7 @@ class RegistrationNode(Node):
     # ---- inputs ---------------------------------------------------------------------------------------------
     @guarded
     def _on_cloud(self, role: str, msg: PointCloud2) -> None:
+        self.input_health.record_arrival(role, time.monotonic())
         if not self.enabled:
             self.engine.drop_input(role, pairing.DISABLED)
             return
@@ -309,6 +314,19 @@ class RegistrationNode(Node):
         self.events.report(f"incompatible_qos_{endpoint.strip('~/')}",
                            f"an endpoint on {endpoint} has incompatible QoS (policy {policy}): they exchange nothing; "
                            f"align them with the qos_overrides parameters", count=max(1, event.total_count_change))
+
+    def _on_message_lost(self, role: str, event: Any) -> None:
+        """The middleware lost samples of a best-effort input in transport: count them, warn with the fix."""
+        count = max(1, event.total_count_change)
+        self.events.report(f"lost_{role}", self.input_health.record_loss(role, count, time.monotonic()), count=count)
+
+    def _check_input_silence(self) -> None:
+        """Track matched publishers per input; log once when one has been silent past input_silence_timeout."""
+        now = time.monotonic()
+        for role, sub in self.subscriptions_by_role.items():
+            warning = self.input_health.update_publishers(role, sub.get_publisher_count(), now)
+            if warning:
+                self.get_logger().warning(warning)
 
     def _log_new_publishers(self) -> None:
         """Log the offered QoS of each newly discovered publisher on an input topic, flagging mismatches."""
@@ -450,6 +468,7 @@ class RegistrationNode(Node):
     @guarded
     def _publish_diagnostics(self) -> None:
         self._log_new_publishers()
+        self._check_input_silence()
         counts = self.engine.accounting()
         self._log_pairing_drops(counts.dropped())
         now_ns = self.get_clock().now().nanoseconds
@@ -477,10 +496,13 @@ class RegistrationNode(Node):
             for outcome, n in sorted(counts.outcomes.get(role, {}).items()):
                 key = outcome if outcome in pairing.USED_OUTCOMES else f"dropped_{outcome}"
                 pipeline[f"{role}_{key}"] = n
+            pipeline.update(self.input_health.values(role, time.monotonic()))
         dropped = sum(counts.dropped().values())
         pipeline["dropped_total"] = dropped
         pipeline["capped_inputs"] = self.events.counts().get("capped", 0)
-        pipe_level = DiagnosticStatus.OK if self.enabled else DiagnosticStatus.WARN
+        input_problems = self.input_health.problems(time.monotonic())
+        pipe_level = DiagnosticStatus.OK if self.enabled and not input_problems else DiagnosticStatus.WARN
+        pipe_message = "; ".join(input_problems) or (f"{dropped} dropped" if dropped else "ok")
         with self._results_lock:
             result_values = {**self._tally.as_dict(), **self._last.figures}
             last = self._last
@@ -491,7 +513,7 @@ class RegistrationNode(Node):
                      "rss_start_mb": self._memory_start_mb[0], "rss_anon_start_mb": self._memory_start_mb[1]}
         return [
             messages.diagnostic_status(f"{name}: pipeline", HARDWARE_ID, pipe_level,
-                                       f"{dropped} dropped" if dropped else "ok", pipeline),
+                                       pipe_message, pipeline),
             messages.diagnostic_status(f"{name}: last result", HARDWARE_ID, last.level, last.message, result_values),
             messages.diagnostic_status(f"{name}: events", HARDWARE_ID,
                                        DiagnosticStatus.WARN if errors else DiagnosticStatus.OK,
@@ -528,5 +550,6 @@ class RegistrationNode(Node):
         self._values = {**self._values, **ours}
         self._thresholds = parameters.thresholds(self._values)
         self.engine.tolerance_s = float(self._values["sync_tolerance"])
+        self.input_health.timeout_s = float(self._values["input_silence_timeout"])
         self.engine.keyframe_policy = parameters.keyframe_policy(self._values)
         self.get_logger().info(f"parameters updated: {ours}")

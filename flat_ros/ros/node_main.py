@@ -1,6 +1,7 @@
 """Console entry point ``flat_registration_node``: the node on a multi-threaded executor until SIGINT or shutdown.
 
 Usage: ``flat_registration_node --ros-args --params-file config/flat_node.yaml -r ~/source:=/points``.
+Before rclpy starts, the shipped Fast DDS profile is applied unless the user chose one (:mod:`flat_ros.ros.dds`).
 """
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import rclpy
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation
 
+from flat_ros.ros import dds
 from flat_ros.ros.node import RegistrationNode
 
 RCLError = rclpy_implementation.RCLError
@@ -28,6 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     """
     interrupted = threading.Event()
     signal.signal(signal.SIGINT, lambda signum, frame: interrupted.set())
+    dds_setup = dds.apply_shipped_profile()
     rclpy.init(args=sys.argv if argv is None else argv)
     node: RegistrationNode | None = None
     executor: MultiThreadedExecutor | None = None
@@ -37,6 +40,7 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as error:
             print(f"flat_registration_node: {error}", file=sys.stderr)
             return 2
+        dds_setup.log(node.get_logger().info, node.get_logger().warning)
         executor = MultiThreadedExecutor(num_threads=EXECUTOR_THREADS)
         executor.add_node(node)
         if not interrupted.is_set():

@@ -16,7 +16,7 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 
 from flat_ros.pairing import MODES, KeyframePolicy
 from flat_ros.quality import QualityThresholds
-from flat_ros.registration.factory import METHODS
+from flat_ros.registration.factory import GLOBAL_BASELINES, METHODS
 
 Value = bool | int | float | str
 REFINEMENTS = ("", "none", "kiss_icp", "open3d")
@@ -93,11 +93,17 @@ SPECS: tuple[ParamSpec, ...] = (
           "about z, a finer view and further RANSAC hypotheses (flat; outdoor presets 0.03); 0: off, -1: the "
           "preset's.",
           low=-1.0, high=1.0),
+    _spec("time_budget_s", -1.0, "estimation", "Seconds per pair after which the heading search adds no candidate "
+          "and returns the best answer so far (flat); 0: the first estimate, -1: the preset's.",
+          low=-1.0, high=3600.0),
     # input admission
     _spec("min_points", 50, "input", "Clouds with fewer finite points are dropped (too_few_points).", live=True,
           low=1, high=1_000_000),
     _spec("max_input_points", 200_000, "input", "Larger clouds are randomly subsampled to this many points "
           "(counted as capped); 0: no cap.", live=True, low=0, high=100_000_000),
+    _spec("input_silence_timeout", 10.0, "input", "Warn (/diagnostics, log once) when an input has a matched "
+          "publisher but no sample for this long (s): large clouds lost in transport; 0: off.", live=True,
+          low=0.0, high=3600.0),
     # pairing
     _spec("mode", "pair", "pairing", "How clouds are paired.", choices=MODES),
     _spec("sync_tolerance", 0.05, "pairing", "Largest source/target stamp difference of a pair (s, pair mode).",
@@ -111,6 +117,9 @@ SPECS: tuple[ParamSpec, ...] = (
     _spec("keyframe_count", 10, "pairing", "New keyframe after this many scans (sequential); 0: off. All three "
           "off: every scan is a keyframe.", live=True, low=0, high=1_000_000),
     # acceptance
+    _spec("min_p_correct", -1.0, "acceptance", "Default gate: publish as accepted only when the calibrated "
+          "probability of being right is at least this (flat, with a calibration next to the weights); -1: the "
+          "preset's (the calibration's choice), 0: off.", live=True, low=-1.0, high=1.0),
     _spec("min_inliers", 10, "acceptance", "Reject results with fewer inlier correspondences.", live=True,
           low=0, high=1_000_000),
     _spec("min_inlier_ratio", 0.0, "acceptance", "Reject results with a lower inlier ratio.", live=True,
@@ -198,7 +207,8 @@ def thresholds(values: dict[str, Value]) -> QualityThresholds:
                              min_fitness=float(values["min_fitness"]),
                              max_icp_translation=_off_if_zero(values["max_icp_translation"]),
                              max_icp_rotation_deg=_off_if_zero(values["max_icp_rotation_deg"]),
-                             reject_degenerate=bool(values["reject_degenerate"]))
+                             reject_degenerate=bool(values["reject_degenerate"]),
+                             min_p_correct=None if values["min_p_correct"] < 0 else float(values["min_p_correct"]))
 
 
 def keyframe_policy(values: dict[str, Value]) -> KeyframePolicy:
@@ -214,7 +224,7 @@ def registrar_kwargs(values: dict[str, Value]) -> dict[str, Any]:
                               "refine": values["refinement"] or None}
     if values["method"] != "flat":
         kwargs["refine"] = "none"  # the baselines have no refinement stage (flat_only_settings warns)
-    if values["method"] == "fpfh_ransac":
+    if values["method"] in GLOBAL_BASELINES:
         if values["voxel_size"] > 0:
             kwargs["voxel_size"] = float(values["voxel_size"])
         return kwargs
@@ -237,6 +247,8 @@ def registrar_kwargs(values: dict[str, Value]) -> dict[str, Any]:
         put("estimation", "method", values["estimator"])
     if values["heading_search_below_confidence"] >= 0:
         put("heading_search", "below_confidence", float(values["heading_search_below_confidence"]))
+    if values["time_budget_s"] >= 0:
+        kwargs["time_budget_s"] = float(values["time_budget_s"])
     if overrides:
         kwargs["overrides"] = overrides
     return kwargs
@@ -247,7 +259,7 @@ def flat_only_settings(values: dict[str, Value]) -> list[str]:
     if values["method"] == "flat":
         return []
     unset = {"max_points": 0, "range_crop_max": 0.0, "tau_c": -1.0, "max_correspondences": 0, "estimator": "",
-             "heading_search_below_confidence": -1.0, "refinement": "", "weights": ""}
+             "heading_search_below_confidence": -1.0, "refinement": "", "weights": "", "time_budget_s": -1.0}
     return [name for name, default in unset.items() if values[name] != default]
 
 

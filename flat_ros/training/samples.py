@@ -6,6 +6,7 @@ is a pure function of the indices it is asked for.
 """
 from __future__ import annotations
 
+import math
 import warnings
 from pathlib import Path
 from typing import Any, Callable
@@ -90,22 +91,51 @@ def _simulator(kind: str, start: int, overlap_range: tuple[float, float],
     return raw
 
 
+#: ``data`` keys passed to :func:`simulate_pair` as they are (outdoor realism: ``sensor``, ``clutter``, ...).
+REALISM_KEYS = ("sensor", "clutter", "height_jitter_m", "pitch_jitter_deg")
+
+
 def _simulator_options(data: dict[str, Any]) -> dict[str, Any]:
     """Keyword options of :func:`simulate_pair` set by the ``data`` section: ``separation_range_m`` [lo, hi], how
-    far apart the two outdoor scans are (the KITTI protocol pairs scans at least 10 m apart)."""
+    far apart the two outdoor scans are (the KITTI protocol pairs scans at least 10 m apart), and the outdoor
+    realism keys of ``REALISM_KEYS`` (see ``flat_ros.data.simulator.OutdoorRealism``)."""
+    options = {key: data[key] for key in REALISM_KEYS if data.get(key) is not None}
     separation = data.get("separation_range_m")
-    if separation is None:
-        return {}
-    if data["kind"] != "outdoor":
-        raise ValueError("data.separation_range_m applies to outdoor simulator pairs only; remove it for "
+    if separation is not None:
+        if len(separation) != 2:
+            raise ValueError(f"data.separation_range_m must be [lo, hi] in metres, got {separation!r}")
+        options["separation_range_m"] = (float(separation[0]), float(separation[1]))
+    if options and data["kind"] != "outdoor":
+        raise ValueError(f"data.{', data.'.join(options)} apply to outdoor simulator pairs only; remove them for "
                          f"kind '{data['kind']}'")
-    if len(separation) != 2:
-        raise ValueError(f"data.separation_range_m must be [lo, hi] in metres, got {separation!r}")
-    return {"separation_range_m": (float(separation[0]), float(separation[1]))}
+    return options
 
 
 def _from_dataset(dataset: Dataset) -> Callable[[int], RawPair]:
     return lambda index: dataset[index % len(dataset)]
+
+
+def _mixed(files: Callable[[int], RawPair], simulator: Callable[[int], RawPair],
+           sim_ratio: float) -> Callable[[int], RawPair]:
+    """A stream in which a ``sim_ratio`` share of the samples are simulator pairs, spread evenly: sample k is the
+    simulator's when floor((k + 1) r) > floor(k r). Each part keeps its own consecutive numbering, so the file
+    pairs cycle in order and the simulator seeds run on from ``train_seed_start``."""
+    def raw(index: int) -> RawPair:
+        simulated_before = math.floor(index * sim_ratio)
+        if math.floor((index + 1) * sim_ratio) > simulated_before:
+            return simulator(simulated_before)
+        return files(index - simulated_before)
+    return raw
+
+
+def _sim_ratio(data: dict[str, Any]) -> float:
+    """``data.sim_ratio``: the share of simulator pairs mixed into a file source (0: none, the default)."""
+    ratio = float(data.get("sim_ratio", 0.0))
+    if not 0.0 <= ratio < 1.0:
+        raise ValueError(f"data.sim_ratio must be in [0, 1), got {ratio} (1 would be data.source: simulator)")
+    if ratio and data["source"] == "simulator":
+        raise ValueError("data.sim_ratio mixes simulator pairs into a file source; the source is the simulator")
+    return ratio
 
 
 def build_pair_dataset(cfg: dict[str, Any], train_cfg: dict[str, Any], split: str) -> PreparedPairs:
@@ -115,11 +145,14 @@ def build_pair_dataset(cfg: dict[str, Any], train_cfg: dict[str, Any], split: st
     train = split == "train"
     steps = int(train_cfg["optim"]["epochs"]) * int(train_cfg["optim"]["steps_per_epoch"])
     source = data["source"]
-    if source == "simulator":
+    sim_ratio = _sim_ratio(data)
+    if source == "simulator" or (train and sim_ratio):
         start = int(data["train_seed_start"] if train else data["val_seed_start"])
         if start + steps * 8 >= TEST_SEED_START and train:
             raise ValueError("training seeds would reach the synthetic test seeds (>= 1e6)")
-        raw = _simulator(kind, start, tuple(data["overlap_range"]), **_simulator_options(data))
+        simulator = _simulator(kind, start, tuple(data["overlap_range"]), **_simulator_options(data))
+    if source == "simulator":
+        raw = simulator
         length = steps * 64 if train else int(data["val_pairs"])
     else:
         if source not in FILE_SOURCES:
@@ -134,6 +167,8 @@ def build_pair_dataset(cfg: dict[str, Any], train_cfg: dict[str, Any], split: st
         else:
             dataset = KittiOdometryDataset(root, split)
         raw = _from_dataset(dataset)
+        if train and sim_ratio:
+            raw = _mixed(raw, simulator, sim_ratio)
         length = steps * 64 if train else min(len(dataset), int(data["val_pairs"]))
     return PreparedPairs(raw, length, cfg, kind, augment=train and bool(data.get("augment", True)),
                          seed=int(train_cfg["seed"]),
