@@ -2,6 +2,9 @@
 
     ros2 launch flat_ros flat_registration.launch.py source_topic:=/points target_topic:=/submap \
         namespace:=robot1 use_sim_time:=true params_file:=/path/to/my_params.yaml
+
+The node's entry point applies the shipped Fast DDS profile (config/fastdds.xml, docs/dds.md) unless
+FASTRTPS_DEFAULT_PROFILES_FILE or FASTDDS_DEFAULT_PROFILES_FILE is set in the environment ``ros2 launch`` runs in.
 """
 import os
 

@@ -7,6 +7,8 @@
 #
 # Environment: FLAT_NODE_PARAMS (parameter file, default config/flat_node.yaml next to this script's folder),
 # FLAT_NODE_EXE (the executable, default the one on PATH, else the repository's .venv).
+# The executable applies the shipped Fast DDS profile (config/fastdds.xml, docs/dds.md) unless
+# FASTRTPS_DEFAULT_PROFILES_FILE or FASTDDS_DEFAULT_PROFILES_FILE is set (empty: Fast DDS's own defaults).
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 params="${FLAT_NODE_PARAMS:-$here/../config/flat_node.yaml}"

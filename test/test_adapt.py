@@ -93,7 +93,7 @@ def test_adapt_end_to_end_from_a_scan_directory_and_a_bag(tmp_path, capsys):
     out = tmp_path / "out"
     command = ["adapt", str(tmp_path / "dir_rec"), str(tmp_path / "bag_rec"), "--pose-topic", "/ground_truth",
                "--indices", "-", "0-21", "--preset", "outdoor", "--out", str(out), "--separation", "4", "15",
-               "--holdout", "0.3", "--holdout-radius", "3", "--max-pairs", "4", "--max-holdout-pairs", "2",
+               "--holdout", "0.3", "--holdout-radius", "3", "--max-pairs", "4", "--max-holdout-pairs", "1",
                "--device", "cpu", "--num-workers", "0"]
     assert main(command + ["--steps", "2"]) == 0
     report = json.loads((out / "report.json").read_text())

@@ -28,7 +28,7 @@ def pipeline_status(harness: Any) -> Any:
 def test_matched_silent_input_warns_with_the_fix_and_clears_on_arrival(harness_factory, room):
     from diagnostic_msgs.msg import DiagnosticStatus
 
-    harness = harness_factory(mode="pair", input_silence_timeout=1.0)
+    harness = harness_factory(mode="pair", input_silence_timeout=2.0)
 
     def silent() -> Any:
         status = pipeline_status(harness)
@@ -39,11 +39,11 @@ def test_matched_silent_input_warns_with_the_fix_and_clears_on_arrival(harness_f
     values = {kv.key: kv.value for kv in status.values}
     assert status.level == DiagnosticStatus.WARN
     assert "qos_overrides" in status.message and "net.core.rmem_max" in status.message
-    assert values["source_publishers"] == "1" and float(values["source_silent_s"]) >= 1.0
+    assert values["source_publishers"] == "1" and float(values["source_silent_s"]) >= 2.0
 
     harness.send_points("source", room.sample(2000, 0), stamp(1.0), "lidar")
-    assert wait_for(lambda: harness.diagnostics("pipeline").get("source_silent_s") == "0.0", 15.0)
-    assert float(harness.diagnostics("pipeline")["target_silent_s"]) >= 1.0  # the target is still silent
+    assert wait_for(lambda: float(harness.diagnostics("pipeline").get("source_silent_s", "nan")) == 0.0, 15.0)
+    assert float(harness.diagnostics("pipeline")["target_silent_s"]) >= 2.0  # the target is still silent
 
 
 def test_silence_is_logged_once_per_episode_and_not_before_the_timeout():

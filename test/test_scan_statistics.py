@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -124,3 +126,10 @@ def test_scan_stats_command_simulated_and_real(tmp_path, capsys):
     with pytest.raises(ValueError, match="nothing to measure"):
         scan_stats.run(parser.parse_args([]))
     assert Preprocessing.from_preset({"preprocessing": {"voxel_size": 0.6, "range_crop": None}}).range_crop[1] > 1e9
+
+
+def test_the_command_parser_starts_without_open3d():
+    probe = ("import sys; from flat_ros.cli import build_parser; build_parser(['scan-stats', '--help']); "
+             "print('open3d' in sys.modules, 'torch' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, check=True)
+    assert done.stdout.strip() == "False False"

@@ -128,9 +128,10 @@ def test_clutter_adds_to_the_same_street_and_traffic_moves():
     assert np.array_equal(cluttered_vertices[:len(plain_vertices)], plain_vertices)
     traffic = Traffic.random(np.random.default_rng(9), plain, around_s=20.0, count=4)
     ends = np.cumsum([16, 16, 8, 8])   # two cars (body and cabin boxes), then two pedestrians (one box each)
-    before, after = ([part.mean(axis=0)[:2] for part in np.split(traffic.mesh_at(plain, t).vertex.positions.numpy(),
-                                                                  ends[:-1])] for t in (0.0, 1.0))
-    moved = np.linalg.norm(np.array(after) - np.array(before), axis=1)
+    before, after = (np.array([part.mean(axis=0)[:2] for part in
+                               np.split(traffic.mesh_at(plain, t).vertex.positions.numpy(), ends[:-1])])
+                     for t in (0.0, 1.0))
+    moved = np.linalg.norm(after - before, axis=1)
     assert moved == pytest.approx(np.abs(traffic.speed), rel=0.2, abs=0.3)
 
 

@@ -11,9 +11,7 @@ HELP = ("compare simulated outdoor LiDAR scans with real scan directories on the
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Declare the command's options."""
-    from flat_ros.data.simulator import SENSORS
-
+    """Declare the command's options (without importing open3d: the simulator checks the sensor name)."""
     parser.add_argument("--real", nargs="*", default=[], metavar="DIR",
                         help="real sequence directories (scans/ beside a meta.json) or plain scan directories")
     parser.add_argument("--role", choices=("train", "all"), default="train",
@@ -24,7 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also measure the source and target scans of N simulated outdoor pairs: with the "
                              "default simulator and, when any option below is given, with those options")
     parser.add_argument("--seed", type=int, default=0, help="first simulator seed (default 0)")
-    parser.add_argument("--sensor", choices=SENSORS, default=None, help="simulated sensor model")
+    parser.add_argument("--sensor", default=None,
+                        help="simulated sensor: a model of flat_ros.data.sensors.LIDAR_MODELS (hdl64e, os1_64, ...) "
+                             "or 'random' (one per pair)")
     parser.add_argument("--clutter", action="store_true", help="simulate clutter and traffic")
     parser.add_argument("--height-jitter", type=float, default=0.0, help="mount height jitter, metres")
     parser.add_argument("--pitch-jitter", type=float, default=0.0, help="pitch and roll jitter, degrees")

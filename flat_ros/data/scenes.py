@@ -2,10 +2,11 @@
 
 Two families: indoor rooms (walls with door and window openings, floor, ceiling, furniture and clutter) and outdoor
 streets (rough sloped ground, facades with recesses, parked cars, poles, trees, walls and kerbs along a closed loop
-road). Streets can be cluttered further (``street_loop(..., clutter_rng=...)``: bushes and leafy trees made of loose
-leaf triangles, which scatter returns through their volume as real vegetation does, vans, signs, lamp posts and
-mounds) and carry :class:`Traffic`, cars and pedestrians that move between two scans. Primitives come from open3d's legacy mesh factories; they are gathered as numpy arrays and merged once into an
-``open3d.t.geometry.TriangleMesh``, which is what ``RaycastingScene`` consumes.
+road). Streets can be cluttered further (``street_loop(..., clutter_rng=...)``: bushes, hedges and leafy trees made
+of loose leaf triangles, which scatter returns through their volume as real vegetation does, vans, signs, lamp posts,
+mounds, and a background row of buildings, walls and trees) and carry :class:`Traffic`, cars and pedestrians that
+move between two scans. Primitives come from open3d's legacy mesh factories; they are gathered as numpy arrays and
+merged once into an ``open3d.t.geometry.TriangleMesh``, which is what ``RaycastingScene`` consumes.
 """
 from __future__ import annotations
 
@@ -558,11 +559,13 @@ def _mound(builder: MeshBuilder, terrain: Terrain, xy: np.ndarray, rng: np.rando
 
 def _street_clutter(builder: MeshBuilder, route: LoopRoute, terrain: Terrain, road_half: float, sidewalk: float,
                     rng: np.random.Generator) -> None:
-    """Vegetation, vans, signs, lamp posts and mounds along both sides of the loop (``street_loop``'s clutter).
+    """Vegetation, vans, signs, lamp posts and mounds along both sides of the loop, and a background row of
+    buildings, walls and trees outside it (``street_loop``'s clutter).
 
     The street's own tree crowns (smooth spheres) get a shell of loose leaves. How green a street is varies: a
     greenery level drawn per street sets the shares of bushes, hedges and leafy trees among the clutter.
     """
+    _background(builder, route, terrain, road_half, sidewalk, rng)
     for centre, radius in list(builder.crowns):
         _foliage(builder, centre, np.full(3, 1.4 * radius), int(300 * radius), rng)
     greenery = rng.uniform(0.0, 1.0)
@@ -603,6 +606,29 @@ def _street_clutter(builder: MeshBuilder, route: LoopRoute, terrain: Terrain, ro
                 away = road_half + sidewalk + rng.uniform(1.0, 25.0)
                 _mound(builder, terrain, route.offset_point(s, side * away)[0], rng)
             s += rng.uniform(3.0, 12.0)
+
+
+def _background(builder: MeshBuilder, route: LoopRoute, terrain: Terrain, road_half: float, sidewalk: float,
+                rng: np.random.Generator) -> None:
+    """A second row of structure outside the loop, 20-60 m from the road behind its frontage: buildings of 3-15 m,
+    walls and fences of 1-2.5 m, and trees, so that a scan sees structure out to its range in every direction
+    rather than open ground beyond the street (real streets are rarely the only thing in sight)."""
+    s = rng.uniform(0.0, 10.0)
+    while s < route.length:
+        xy, heading = route.offset_point(s, -(road_half + sidewalk + rng.uniform(20.0, 60.0)))
+        z = float(terrain.height(xy))
+        kind = rng.choice(["building", "wall", "tree"], p=[0.5, 0.25, 0.25])
+        if kind == "building":
+            size = (rng.uniform(8.0, 25.0), rng.uniform(8.0, 20.0), rng.uniform(3.0, 15.0))
+            builder.box((size[0], size[1], size[2] + 1.0), np.array([*xy, z + (size[2] - 1.0) / 2]),
+                        float(heading) + rng.normal(0.0, 0.3))
+        elif kind == "wall":
+            height = rng.uniform(1.0, 2.5)
+            builder.box((rng.uniform(5.0, 20.0), 0.25, height + 0.5), np.array([*xy, z + (height - 0.5) / 2]),
+                        float(heading) + rng.normal(0.0, 0.3))
+        else:
+            _tree(builder, terrain, xy, rng)
+        s += rng.uniform(6.0, 20.0)
 
 
 @dataclass

@@ -258,10 +258,11 @@ class OutdoorRealism:
     """Opt-in realism of outdoor pairs; the defaults leave a seed's pair exactly as it was.
 
     ``sensor``: a name of ``LIDAR_MODELS`` (its beams, ranges and mount height), "random" for one drawn per pair,
-    or None for the given (or default) ``SpinningLidar``. ``clutter``: vegetation, vans, signs, lamp posts and
-    mounds in the street, and traffic that moves between the two scans. ``height_jitter_m``: the mount height of
-    a pair's sensor is drawn within +- this of its model's. ``pitch_jitter_deg``: each scan's sensor is pitched
-    and rolled by up to this (a braking car, a tilted mount, uneven road).
+    or None for the given (or default) ``SpinningLidar``. ``clutter``: vegetation (bushes, hedges, leafy trees,
+    leaves on the street's trees), vans, signs, lamp posts, mounds and a background row of buildings, walls and trees
+    (``flat_ros.data.scenes.street_loop``), and traffic that moves between the two scans. ``height_jitter_m``: the
+    mount height of a pair's sensor is drawn within +- this of its model's. ``pitch_jitter_deg``: each scan's sensor
+    is pitched and rolled by up to this (a braking car, a tilted mount, uneven road).
     """
 
     sensor: str | None = None
@@ -279,6 +280,7 @@ class OutdoorRealism:
 
     @property
     def is_default(self) -> bool:
+        """Whether every option is off (the pair is the one the simulator made before these options existed)."""
         return self == OutdoorRealism()
 
     def meta(self, sensor: str | None, height: float) -> dict:
@@ -319,10 +321,11 @@ class _OutdoorRig:
         return T
 
     def traffic_around(self, s: float) -> Traffic | None:
+        """Fresh traffic around road position ``s`` when clutter is on (one draw per viewpoint tried), else None."""
         return Traffic.random(self._clutter_rng, self.scene, s) if self.realism.clutter else None
 
-    def scan(self, raycaster: o3d.t.geometry.RaycastingScene, world_T_sensor: np.ndarray, rng: np.random.Generator, traffic: Traffic | None,
-             time_s: float) -> np.ndarray:
+    def scan(self, raycaster: o3d.t.geometry.RaycastingScene, world_T_sensor: np.ndarray, rng: np.random.Generator,
+             traffic: Traffic | None, time_s: float) -> np.ndarray:
         """One scan, with the traffic (if any) where it is at ``time_s``."""
         movers = make_raycaster(traffic.mesh_at(self.scene, time_s)) if traffic is not None else None
         return self.lidar.scan(raycaster, world_T_sensor, rng, movers)

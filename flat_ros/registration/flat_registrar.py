@@ -450,7 +450,7 @@ class FlatRegistrar:
             result.evidence = evidence.as_dict()
             if self.calibration is not None:
                 result.p_correct = self.calibration.p_correct(evidence)
-            elif self.calibration_warning:
+            if self.calibration_warning:
                 result.warnings.append(self.calibration_warning)
         result.min_p_correct = self.min_p_correct
         result.accepted = result.success and (result.p_correct is None or self.min_p_correct is None
