@@ -20,8 +20,9 @@ the node as shipped, in its own process (console entry point, ``mode:=pair``, ``
 entry point's Fast DDS profile), fed by this process with Fast DDS's defaults (as a LiDAR driver) with simulated
 HDL-64E pairs densified to about 120 000 points, x y z intensity (1.9 MB a cloud), for ``--duration`` seconds:
 processed, dropped by reason, samples lost in transport, latency source stamp -> pose (median, p95), accuracy, and
-the node process's memory (its /diagnostics) after the warm-up and at the end. The baseline of the ratio is the
-publishing period: latency / period says whether the node keeps up.
+the node process's memory (its /diagnostics) after the warm-up and at the end. The baseline, measured in this
+process before the node starts, is the bare FLAT registrar (preset outdoor) on the same clouds: the node's median
+latency over its median time, and the pairs it processed per second over the pairs the bare registrar can.
 """
 from __future__ import annotations
 
@@ -166,10 +167,25 @@ def make_real_size_pairs(points: int) -> list[tuple[object, object, np.ndarray]]
     return pairs
 
 
+def bare_flat_seconds(pairs: list[tuple[object, object, np.ndarray]], repeats: int) -> float:
+    """Median time of the bare FLAT outdoor registrar on the clouds of ``pairs`` (read as the node reads them)."""
+    from flat_ros.io.pointcloud2 import read_xyz
+
+    registrar = build_registrar("flat", preset="outdoor")
+    times = []
+    for k in range(repeats):
+        source, target, _ = pairs[k % len(pairs)]
+        start = time.perf_counter()
+        registrar.register(read_xyz(source), read_xyz(target))
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
 def run_real_size(args: argparse.Namespace) -> int:
     from shipped_node import ShippedNode
 
     pairs = make_real_size_pairs(args.real_points)
+    baseline = bare_flat_seconds(pairs, repeats=2 * REAL_SIZE_VARIANTS)
     node = ShippedNode(domain_id=args.domain)
     memory: dict[str, tuple[float, float]] = {}
     truths: dict[int, np.ndarray] = {}
@@ -191,6 +207,7 @@ def run_real_size(args: argparse.Namespace) -> int:
         publish_s = time.perf_counter() - start
         node.spin_until(lambda: node.pipeline.get("queued_jobs") == "0" and node.pipeline.get("source_pending") == "0"
                         and node.pipeline.get("target_pending") == "0", 120.0)
+        drained_s = time.perf_counter() - start
         node.spin_until(lambda: False, 2.0)
         memory["end"] = (float(node.resources["rss_mb"]), float(node.resources["rss_anon_mb"]))
         memory["start"] = (float(node.resources["rss_start_mb"]), float(node.resources["rss_anon_start_mb"]))
@@ -218,6 +235,9 @@ def run_real_size(args: argparse.Namespace) -> int:
               f"{percentile(latencies, 95) * 1e3:.0f} ms, max {max(latencies) * 1e3:.0f} ms; latency / publishing "
               f"period = {median_latency * args.rate:.2f}")
         print(f"  accuracy: {accurate}/{len(poses)} poses within 5 deg / 0.5 m")
+        print(f"  bare FLAT registrar (this process, same clouds, before the node): median {baseline * 1e3:.0f} ms; "
+              f"node latency / registrar time = {median_latency / baseline:.2f}; pairs processed per second / "
+              f"1 over registrar time = {len(verdicts) / drained_s * baseline:.2f}")
     for label, index in (("resident", 0), ("anonymous resident", 1)):
         first, last = memory.get("warm-up", memory["start"])[index], memory["end"][index]
         print(f"  node {label} memory: {memory['start'][index]:.0f} MiB at start, {first:.0f} MiB after "

@@ -43,9 +43,9 @@ def main() -> None:
         for name, options in variants.items():
             totals[name] += seconds(args.seed + k, options)
     base = totals["default"] / args.pairs
-    print(f"{'variant':<18} {'s / pair':>9} {'x default':>10}")
+    print(f"{'variant':<22} {'s / pair':>9} {'x default':>10}")
     for name, total in totals.items():
-        print(f"{name:<18} {total / args.pairs:9.3f} {total / args.pairs / base:10.2f}")
+        print(f"{name:<22} {total / args.pairs:9.3f} {total / args.pairs / base:10.2f}")
 
 
 if __name__ == "__main__":

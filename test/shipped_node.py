@@ -18,7 +18,9 @@ import numpy as np
 
 NAMESPACE = "/real_size"
 BASE = f"{NAMESPACE}/flat_registration_node"
-ATTEMPTS = 8
+ATTEMPTS = 12
+#: Between the target and the source of a pair: one cloud at a time in the node's receive buffer, as two sensors.
+PAIR_GAP_S = 0.5
 ARRIVAL_TIMEOUT_S = 8.0
 RESULT_TIMEOUT_S = 120.0
 OUSTER_DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "t", "reflectivity", "ring", "ambient", "range"],
@@ -152,6 +154,7 @@ class ShippedNode:
             stamp_ns = time.time_ns()
             for role, publisher in publishers.items():
                 publisher.publish(make(role, stamp_ns))
+                self.spin_until(lambda: False, PAIR_GAP_S)
             if self.spin_until(lambda: all(self.received(r) > before[r] for r in publishers), ARRIVAL_TIMEOUT_S):
                 assert self.spin_until(lambda: stamp_ns in self.verdicts, RESULT_TIMEOUT_S), (
                     f"no verdict on the pair stamped {stamp_ns}: {self.pipeline}")

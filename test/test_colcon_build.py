@@ -47,11 +47,12 @@ def test_share_holds_package_xml_marker_config_and_launch_scripts(installed):
     share = installed / "share" / "flat_ros"
     assert (share / "package.xml").read_bytes() == (REPO / "package.xml").read_bytes()
     assert (installed / "share" / "ament_index" / "resource_index" / "packages" / "flat_ros").is_file()
-    for folder, pattern in (("config", "*.yaml"), ("launch_scripts", "*")):
+    for folder, patterns in (("config", ("*.yaml", "*.xml")), ("launch_scripts", ("*",))):
         assert (share / folder).is_dir()
-        expected = sorted(p.name for p in (REPO / folder).glob(pattern) if p.is_file())
+        expected = sorted(p.name for pattern in patterns for p in (REPO / folder).glob(pattern) if p.is_file())
         assert sorted(p.name for p in (share / folder).iterdir()) == expected
     assert (share / "config" / "indoor.yaml").is_file()
+    assert (share / "config" / "fastdds.xml").is_file()  # the entry point's Fast DDS profile (docs/dds.md)
 
 
 def test_executables_are_installed_in_lib_flat_ros(installed):

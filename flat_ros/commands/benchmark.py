@@ -96,7 +96,8 @@ def run(args: argparse.Namespace) -> int:
         if calibrated:
             from flat_ros.registration.calibration import save_reliability_diagram
             png = Path(args.out).with_name(Path(args.out).stem + "_reliability.png")
-            save_reliability_diagram([r.p_correct for r in calibrated], [r.success for r in calibrated], png, title)
+            save_reliability_diagram([r.p_correct for r in calibrated], [r.success for r in calibrated], png,
+                                     f"p_correct on {Path(args.directory).name} (preset {args.preset})")
             print(f"\nreliability diagram of p_correct: {png}")
     elif args.rotations:
         print("\n(no PNG of recall against rotation angle: it is written next to --out)")

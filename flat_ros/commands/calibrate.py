@@ -14,7 +14,7 @@ from flat_ros.cli_options import add_time_budget_argument
 NAME = "calibrate"
 HELP = ("fit p_correct (the calibrated probability that an answer is right) for a preset's weights on simulator "
         "pairs (and, outdoors, pairs mined from the train ranges of posed sequences) and store it next to them")
-DEFAULT_SIM_PAIRS = {"indoor": 150, "outdoor": 100}
+DEFAULT_SIM_PAIRS = {"indoor": 72, "outdoor": 36}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -24,12 +24,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None,
                         help="calibration file to write (default: <weights>.calibration.json next to the weights)")
     parser.add_argument("--sim-pairs", type=int, default=None,
-                        help="simulator pairs from seed 700000 on (default: indoor 150, outdoor 100)")
+                        help="simulator pairs from seed 700000 on (default: indoor 72, outdoor 36)")
     parser.add_argument("--sequences", default=None,
                         help="directory of posed sequences (<name>/meta.json with roles.train, poses.txt, scans/): "
                              "pairs are mined from their train ranges only")
-    parser.add_argument("--mined-per-sequence", type=int, default=30,
-                        help="most mined pairs per sequence (default 30)")
+    parser.add_argument("--mined-per-sequence", type=int, default=12,
+                        help="most mined pairs per sequence (default 12)")
     parser.add_argument("--rows", default=None, help="also write every fitting pair's evidence and label (JSON)")
     parser.add_argument("--device", default="cpu", help="auto | cpu | cuda (default cpu)")
     add_time_budget_argument(parser)
