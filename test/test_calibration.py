@@ -144,7 +144,8 @@ def test_a_right_answer_scores_above_an_unrelated_pair():
 
 
 def test_the_committed_command_reproduces_its_model(tmp_path):
-    """Two runs of ``flat-ros calibrate`` without a time budget give the same model and gate."""
+    """Two runs of ``flat-ros calibrate`` without a time budget give the same model and gate (to float rounding:
+    the threaded network and ICP may round differently from run to run)."""
     models = []
     for run in ("a", "b"):
         out = tmp_path / f"{run}.calibration.json"
@@ -155,7 +156,8 @@ def test_the_committed_command_reproduces_its_model(tmp_path):
         assert f"calibration written to {out}" in done.stdout
         models.append(CalibrationModel.load(out))
     a, b = models
-    assert a.coef == b.coef and a.intercept == b.intercept and a.min_p_correct == b.min_p_correct
+    np.testing.assert_allclose(a.coef, b.coef, rtol=1e-6, atol=1e-9)
+    assert a.intercept == pytest.approx(b.intercept, rel=1e-6) and a.min_p_correct == pytest.approx(b.min_p_correct)
     assert a.data["pairs"] == 6 and a.data["right"] == b.data["right"] and a.data["per_origin"] == b.data["per_origin"]
     assert a.weights_sha256 == file_sha256(WEIGHTS_DIR / "indoor.safetensors")
 

@@ -3,8 +3,9 @@
 Indoor (3DMatch): a full random rotation of one of the two clouds and +-2.5 mm noise. Outdoor (KITTI): +-5 mm noise,
 one scale factor in [0.8, 1.2] and one shift of up to 2 m per axis applied to both clouds; on top of the paper, a
 turn of one cloud about the up axis (``data.augment_yaw_deg``: a LiDAR revisits a place from any heading) and a
-few degrees of roll and pitch (``data.augment_tilt_deg``: sensor mounting and uneven ground), both off by default. Noise is uniform per
-coordinate (the GeoTransformer convention, (rand - 0.5) * 2 * amplitude); it does not touch the ground truth.
+few degrees of roll and pitch (``data.augment_tilt_deg``: sensor mounting and uneven ground), both off by default.
+Noise is uniform per coordinate (the GeoTransformer convention, (rand - 0.5) * 2 * amplitude); it does not touch the
+ground truth.
 The rotation's largest angle is a training-config key (``data.augment_max_rotation_deg``, default 180 = the
 paper's full rotation): a short CPU run can limit it, at the price of features that are robust to that range only.
 """

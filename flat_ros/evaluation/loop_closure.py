@@ -3,9 +3,9 @@
 A candidate is *accepted* when registration succeeded with confidence >= ``min_confidence``, at least
 ``min_inliers`` inliers and, when ``min_p_correct`` is set, a calibrated p_correct at least that (a registrar
 without a calibration passes that check). Against ground truth a candidate is a *true loop* when the scans really
-overlap (overlap >= ``min_overlap``, or the ``is_loop`` flag of the candidates file). An accepted candidate counts as a true positive
-only when it is a true loop AND its transform is correct: a wrong transform accepted into a pose graph wrecks the
-map as surely as a false loop, so both are false positives. Recall is over the true loops.
+overlap (overlap >= ``min_overlap``, or the ``is_loop`` flag of the candidates file). An accepted candidate counts
+as a true positive only when it is a true loop AND its transform is correct: a wrong transform accepted into a pose
+graph wrecks the map as surely as a false loop, so both are false positives. Recall is over the true loops.
 """
 from __future__ import annotations
 
