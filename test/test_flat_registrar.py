@@ -78,7 +78,7 @@ def test_inference_sees_no_ground_truth(registrar, sim_pair):
     assert list(inspect.signature(FlatRegistrar.register).parameters) == ["self", "source", "target",
                                                                           "initial_guess"]
     assert list(inspect.signature(FLAT.forward).parameters) == ["self", "source", "target", "coarse_pairs", "timer",
-                                                                "runner"]
+                                                                "runner", "target_encoding"]
     # ... the model is in eval mode, and a registration leaves it untouched (no gradient, no parameter change).
     assert not any(module.training for module in registrar.model.modules())
     before = {name: p.detach().clone() for name, p in registrar.model.named_parameters()}

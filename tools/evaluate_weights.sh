@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # Score a weights file the way the model cards report it: FLAT next to FPFH + RANSAC and ICP from identity (one
 # `flat-ros benchmark --baselines` run per set) on fixed synthetic test sets, whose seeds are never used in
-# training (training uses seeds 0..steps, validation 500 000+, checkpoint selection 600 000+), and on the real
-# pairs of ../shared/data/real of the preset's kind (skipped when ../shared is absent).
+# training (training uses seeds 0..steps, validation 500 000+, checkpoint selection 600 000+), on the real
+# pairs of ../shared/data/real of the preset's kind and, outdoors, on the 58 real LiDAR validation pairs of
+# ../shared/data/real_lidar/val_pairs, also with the heading search off (`--time-budget 0`: the first estimate);
+# the real sets are skipped when ../shared is absent.
 #
 #   tools/evaluate_weights.sh indoor|outdoor [WEIGHTS] [OUT_DIR] [REFINE]
 #
@@ -69,9 +71,20 @@ else
     echo "no $real/pairs.json: real pairs skipped" >&2
 fi
 
+val=../shared/data/real_lidar/val_pairs
+if [ "$preset" = outdoor ] && [ -f "$val/pairs.json" ]; then
+    rm -f "$out/sets/real_lidar_val"
+    ln -s "$(cd "$val" && pwd)" "$out/sets/real_lidar_val"
+    sets+=(real_lidar_val)
+    "$cli" benchmark "$val" --preset "$preset" --weights "$weights" "${refine_args[@]}" --time-budget 0 \
+        --out "$out/real_lidar_val_no_search.json" > "$out/real_lidar_val_no_search.md"
+    echo "== real_lidar_val, heading search off ($out/real_lidar_val_no_search.md)"
+    grep -E '^\| flat \|' "$out/real_lidar_val_no_search.md" | head -1
+fi
+
 for set in "${sets[@]}"; do
     "$cli" benchmark "$out/sets/$set" --preset "$preset" --weights "$weights" "${refine_args[@]}" --baselines \
         --out "$out/$set.json" > "$out/$set.md"
     echo "== $set ($out/$set.md)"
-    grep -E '^\| (flat|fpfh_ransac|icp) \|' "$out/$set.md" | head -3
+    grep -E '^\| (flat|fpfh_ransac|kiss_matcher|icp) \|' "$out/$set.md" | head -4
 done
