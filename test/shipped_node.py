@@ -18,9 +18,11 @@ import numpy as np
 
 NAMESPACE = "/real_size"
 BASE = f"{NAMESPACE}/flat_registration_node"
-ATTEMPTS = 12
+#: Best effort loses whole clouds when a 12 MB burst overflows the receive buffer (this VM caps it at 4 MiB), so a
+#: pair is published again until both clouds arrive; observed: 1-12 attempts for 12 MB clouds.
+ATTEMPTS = 30
 #: Between the target and the source of a pair: one cloud at a time in the node's receive buffer, as two sensors.
-PAIR_GAP_S = 0.5
+PAIR_GAP_S = 1.0
 ARRIVAL_TIMEOUT_S = 8.0
 RESULT_TIMEOUT_S = 120.0
 OUSTER_DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "t", "reflectivity", "ring", "ambient", "range"],
