@@ -25,6 +25,7 @@
   <exec_depend>python3-safetensors-pip</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
   <exec_depend>python3-kiss-icp-pip</exec_depend>
+  <exec_depend>python3-kiss-matcher-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>

@@ -18,7 +18,7 @@
     tau_c: -1.0
     max_correspondences: 0
     estimator: ''                 # '' | lgr | ransac
-    heading_search_below_confidence: -1.0   # -1 = the preset's (outdoor 0.03), 0 = off
+    heading_search_below_confidence: -1.0   # -1 = the preset's (0.03: search when the gate rejects), 0 = off
     time_budget_s: -1.0           # s per pair, search included; -1 = the preset's, 0 = the first estimate
     # input admission (live)
     min_points: 50

@@ -86,12 +86,17 @@ loss:
   negative_margin: 1.4             # Delta_n
   log_scale: 24.0                  # initial circle-loss scale omega (learned, >= 1)
   overlap_weight: 1.0              # weight of the overlap-score BCE (our addition; the paper is silent)
-heading_search:                    # off: RGB-D fragments share no up axis to turn about (see outdoor.yaml)
-  below_confidence: 0.0
+heading_search:                    # no turned views: RGB-D fragments share no up axis to turn about (see outdoor.yaml)
+  below_confidence: 0.03           # search when the gate rejects the first estimate (no calibration: below this confidence)
+  classical: kiss_matcher          # rotation invariant: a camera held any way still gets a candidate
+  fit_radius: 0.025                # fit: share of source points this close to the target (m; half the voxel)
+  min_fit_gain: 0.01               # the candidate replaces the estimate only if its fit is higher by this much
+  hypotheses: 1                    # no further RANSAC hypotheses
 baselines:                         # classical methods of --method and --baselines (flat-ros benchmark)
   fpfh_ransac:
     voxel_size: 0.05
   kiss_matcher:
     voxel_size: 0.05
 time_budget_s: 1.5                 # seconds per pair, heading search included: no candidate is added once spent (null: no limit)
+protocol: 3dmatch                  # the success criterion p_correct estimates: RMSE < 0.2 m
 min_p_correct: null                 # default gate: accept when p_correct >= this (null: the value stored with the calibration)

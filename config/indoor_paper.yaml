@@ -93,4 +93,5 @@ baselines:                         # classical methods of --method and --baselin
   kiss_matcher:
     voxel_size: 0.05
 time_budget_s: 1.5                 # seconds per pair, heading search included: no candidate is added once spent (null: no limit)
+protocol: 3dmatch                  # the success criterion p_correct estimates: RMSE < 0.2 m
 min_p_correct: null                 # default gate: accept when p_correct >= this (null: the value stored with the calibration)

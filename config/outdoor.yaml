@@ -87,16 +87,18 @@ loss:
   log_scale: 24.0                  # initial circle-loss scale omega (learned, >= 1)
   overlap_weight: 1.0              # weight of the overlap-score BCE (our addition; the paper is silent)
 heading_search:                    # a doubtful estimate is retried with the source turned about z (level LiDAR, z up)
-  below_confidence: 0.03           # retry when the confidence is below this or the estimate failed (0: never)
+  below_confidence: 0.03           # search when the gate rejects the first estimate (no calibration: below this; 0: never)
   angles_deg: [90, 180, 270]       # turns tried (180: loops closed driving the other way)
   min_fit_gain: 0.01               # a candidate replaces the estimate only if its fit is higher by this much
   fit_radius: 0.3                  # fit: share of source points this close to the target (m; 1.0 prefers flipped streets)
   hypotheses: 3                    # RANSAC hypotheses per heading (sequential: each on the matches the others leave)
   scales: [1.15]                   # input scales tried besides 1, every heading at each (trained with scales 0.8-1.2)
+  classical: kiss_matcher          # also weigh this classical global registration's answer, refined (null: none)
 baselines:                         # classical methods of --method and --baselines (flat-ros benchmark)
   fpfh_ransac:
     voxel_size: 0.5
   kiss_matcher:
     voxel_size: 0.3                # the KISS-Matcher authors' setting for LiDAR scans
-time_budget_s: 4.5                 # seconds per pair, heading search included: no candidate is added once spent (null: no limit)
+time_budget_s: 1.5                 # s per pair, search included (null: no limit); median within 1.5x FPFH on train-range pairs
+protocol: kitti                    # the success criterion p_correct estimates: RRE < 5 deg and RTE < 2 m
 min_p_correct: null                 # default gate: accept when p_correct >= this (null: the value stored with the calibration)

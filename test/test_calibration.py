@@ -200,3 +200,39 @@ def test_loop_check_gates_and_sweeps_p_correct():
     curve = pr_curve(records, decide(records, AcceptancePolicy()), AcceptancePolicy(), "p_correct")
     assert curve.full_precision_threshold == 0.8 and curve.full_precision_recall == 0.5   # 2 of 4 true loops
     assert decide([record(4, None, True)], AcceptancePolicy(min_p_correct=0.9))[0].accepted
+
+
+def test_tolerance_moves_sit_on_the_success_boundary():
+    """LiDAR: 2 m along x and y and 5 deg about z, each just at the KITTI criterion; indoors 0.2 m along each
+    axis (the 3DMatch RMSE bound)."""
+    from flat_ros.evaluation.metrics import PROTOCOLS, rre_deg, rte
+    from flat_ros.registration.calibration import tolerance_moves
+
+    lidar = tolerance_moves("kitti")
+    assert len(lidar) == 6
+    errors = sorted((round(rre_deg(move, np.eye(4)), 6), round(rte(move, np.eye(4)), 6)) for move in lidar)
+    assert errors == [(0.0, 2.0)] * 4 + [(5.0, 0.0)] * 2
+    indoor = tolerance_moves("3dmatch")
+    assert len(indoor) == 6 and all(np.isclose(np.linalg.norm(m[:3, 3]), PROTOCOLS["3dmatch"].max_rmse)
+                                    for m in indoor)
+
+
+def test_slide_margin_is_small_on_a_featureless_street_and_large_at_a_crossing():
+    """Two parallel walls along x (a straight street): the answer slid 2 m along the street fits as well as the
+    truth, so its slide margin is near 0; add a cross wall and the slide costs most of the fit."""
+    from flat_ros.registration.calibration import tolerance_moves
+    from flat_ros.registration.heading_search import FitScorer
+
+    rng = np.random.default_rng(0)
+    along = rng.uniform(-40, 40, 6000)
+    height = rng.uniform(0, 5, 6000)
+    side = np.where(rng.uniform(size=6000) < 0.5, -6.0, 6.0)
+    street = np.column_stack([along, side, height])
+    cross = np.column_stack([np.full(3000, 8.0), rng.uniform(-6, 6, 3000), rng.uniform(0, 5, 3000)])
+
+    def slide_margin(cloud: np.ndarray) -> float:
+        scorer = FitScorer(cloud[::2], cloud[1::2], 0.3)
+        return scorer.fit(np.eye(4)) - max(scorer.fit(move) for move in tolerance_moves("kitti"))
+
+    assert slide_margin(street) < 0.05
+    assert slide_margin(np.vstack([street, cross])) > slide_margin(street) + 0.1

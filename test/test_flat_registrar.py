@@ -28,7 +28,8 @@ from flat_ros.registration.result import COVARIANCE_CAP, COVARIANCE_FLOOR, Regis
 from synthetic_clouds import room
 
 #: Small clouds keep every registration in this file below a few seconds of one CPU thread.
-SMALL = {"preprocessing": {"max_points": 800}, "weights": None}
+#: Small clouds and an untrained network; the search off, so that every result is the network's own.
+SMALL = {"preprocessing": {"max_points": 800}, "weights": None, "heading_search": {"below_confidence": 0.0}}
 #: The stages FlatRegistrar times on a successful run without refinement.
 STAGES = ("preprocessing", "encoder", "transformer", "decoder", "matching", "estimation")
 #: Peak resident memory a real indoor registration may add (the issue's target is 3 GB; measured ~0.3 GB).

@@ -22,7 +22,17 @@ from flat_ros.registration.heading_search import FitScorer, HeadingSearch, rotat
 pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 SEARCH_OFF = {"heading_search": {"below_confidence": 0.0}}
-# The search's outcomes below are those of the whole search: no time budget (whose reach depends on the CPU's load).
+# The network's own views: no classical candidate.
+NETWORK_VIEWS = {"heading_search": {"classical": None}}
+# The search's outcomes below are those of the whole search: no time budget (whose reach depends on the CPU's load)
+# and no calibration (which ends the search at the first trusted winner), unless a test says otherwise.
+EXHAUSTIVE = {"time_budget_s": None, "use_calibration": False}
+
+
+def network_search(overrides: dict | None = None) -> FlatRegistrar:
+    """The shipped outdoor registrar searching every view of the network's, without the classical candidate."""
+    section = {**NETWORK_VIEWS["heading_search"], **((overrides or {}).get("heading_search", {}))}
+    return FlatRegistrar("outdoor", overrides={"heading_search": section}, **EXHAUSTIVE)
 
 
 def registered(pair, result) -> bool:
@@ -51,13 +61,14 @@ def test_settings_from_a_preset_and_off_without_a_section():
     ({"fit_radius": 0}, "fit_radius"),
     ({"fit_radius": "far"}, "must be numbers"),
     ({"below_confidnce": 0.1}, "unknown keys"),
-    ({"below_confidence": 0.1}, "angles_deg and scales are empty"),
+    ({"below_confidence": 0.1}, "angles_deg and scales are empty and classical is null"),
     ({"scales": [1.0]}, "other than 1"),
     ({"scales": [0.1]}, "scales must be input scales in"),
     ({"scales": [float("inf")]}, "scales must be input scales in"),
     ({"scales": 1.15}, "scales must be a list"),
     ({"hypotheses": 0}, "hypotheses must be an integer in"),
     ({"hypotheses": 2.5}, "hypotheses must be an integer"),
+    ({"classical": "ndt"}, "classical must be one of"),
 ])
 def test_bad_settings_are_clear_errors(section, message):
     with pytest.raises(ValueError, match=message):
@@ -126,7 +137,7 @@ def turn_pair():
 
 def test_a_pair_across_a_turn_is_registered_by_the_search(turn_pair):
     straight = FlatRegistrar("outdoor", overrides=SEARCH_OFF).register(turn_pair.source, turn_pair.target)
-    searched = FlatRegistrar("outdoor", time_budget_s=None).register(turn_pair.source, turn_pair.target)
+    searched = network_search().register(turn_pair.source, turn_pair.target)
     assert not registered(turn_pair, straight)
     assert straight.source_heading_deg == 0.0 and "heading_search" not in straight.timings
     assert registered(turn_pair, searched), searched.warnings
@@ -137,10 +148,46 @@ def test_a_pair_across_a_turn_is_registered_by_the_search(turn_pair):
     assert assess(searched, QualityThresholds()).as_dict()["source_heading_deg"] == searched.source_heading_deg
 
 
+@pytest.fixture(scope="module")
+def turned_street():
+    """A KITTI-protocol test pair (seed 1 300 008), its source turned by 120 degrees: the network alone misses it."""
+    pair = simulate_pair("outdoor", 1300008, (0.1, 0.95), separation_range_m=(10, 15))
+    turn = np.eye(4)
+    turn[:3, :3] = yaw_rotation(120.0)
+    return replace(pair, source=pair.source @ turn[:3, :3].T,
+                   T_target_source=pair.T_target_source @ np.linalg.inv(turn))
+
+
+def test_the_classical_candidate_registers_a_turn_without_the_network_views(turned_street):
+    """KISS-Matcher is rotation invariant: with no turned or scaled view and one hypothesis, the search registers
+    the turned pair, and the result says the classical answer was kept."""
+    only_classical = {"heading_search": {"angles_deg": [], "scales": [], "hypotheses": 1,
+                                         "classical": "kiss_matcher"}}
+    alone = FlatRegistrar("outdoor", overrides=SEARCH_OFF).register(turned_street.source, turned_street.target)
+    registrar = FlatRegistrar("outdoor", overrides=only_classical, **EXHAUSTIVE)
+    result = registrar.register(turned_street.source, turned_street.target)
+    assert not registered(turned_street, alone)
+    assert registered(turned_street, result), result.warnings
+    assert result.heading_search["chosen"] == "kiss_matcher" and result.timings["classical"] > 0.0
+    assert any(w.startswith("heading search: the kiss_matcher estimate, refined,") for w in result.warnings)
+
+
+def test_with_a_calibration_the_search_ends_at_the_first_trusted_winner(turned_street):
+    """Calibrated, no budget, a gate of 0.3: the first estimate is rejected, a candidate of the first view (a further
+    hypothesis or the classical answer) wins and the gate accepts it, so the search stops there, before any turned
+    view of the network."""
+    registrar = FlatRegistrar("outdoor", overrides={"min_p_correct": 0.3}, time_budget_s=None)
+    result = registrar.register(turned_street.source, turned_street.target)
+    progress = result.heading_search
+    assert registered(turned_street, result), result.warnings
+    assert result.accepted and progress["stopped_when_trusted"] and progress["chosen"] != "first", progress
+    assert progress["views_run"] == 1 < progress["views_total"] and not progress["stopped_by_budget"]
+
+
 def test_a_scale_whose_clouds_are_too_large_is_skipped_and_said(turn_pair, monkeypatch):
     """With the superpoint limit at the pair's count at scale 1, the finer view cannot be prepared: the search
     goes on without it, registers the pair by a turn, and the result says the scale was skipped."""
-    registrar = FlatRegistrar("outdoor", time_budget_s=None)
+    registrar = network_search()
     coarsest = max(registrar.cloud_pyramid(cloud, name, [])[1].points[-1].shape[0]
                    for cloud, name in ((turn_pair.source, "source"), (turn_pair.target, "target")))
     monkeypatch.setattr(flat_registrar, "MAX_SUPERPOINTS", coarsest)
@@ -150,12 +197,15 @@ def test_a_scale_whose_clouds_are_too_large_is_skipped_and_said(turn_pair, monke
     assert any(w.startswith("heading search: scale 1.15 skipped") and "superpoints" in w for w in result.warnings)
 
 
-def test_a_confident_pair_is_not_searched():
+def test_a_trusted_pair_is_not_searched():
+    """The first estimate of a plain pair is accepted by the calibrated gate: the search does not run (and, without
+    the calibration, the confidence alone keeps it off too)."""
     pair = simulate_pair("outdoor", 600001, (0.1, 0.95), separation_range_m=(10, 15))
     result = FlatRegistrar("outdoor", time_budget_s=None).register(pair.source, pair.target)
-    assert registered(pair, result)
-    assert result.confidence >= 0.02
-    assert result.source_heading_deg == 0.0 and "heading_search" not in result.timings
+    assert registered(pair, result) and result.accepted
+    assert result.heading_search is None and "heading_search" not in result.timings
+    uncalibrated = FlatRegistrar("outdoor", **EXHAUSTIVE).register(pair.source, pair.target)
+    assert uncalibrated.confidence >= 0.03 and uncalibrated.heading_search is None
 
 
 def test_a_loop_closed_driving_the_other_way_is_registered_at_180_degrees():
@@ -167,7 +217,7 @@ def test_a_loop_closed_driving_the_other_way_is_registered_at_180_degrees():
     source = pair.source @ turn[:3, :3].T
     reversed_pair = replace(pair, source=source, T_target_source=pair.T_target_source @ np.linalg.inv(turn))
     straight = FlatRegistrar("outdoor", overrides=SEARCH_OFF).register(source, pair.target)
-    searched = FlatRegistrar("outdoor", time_budget_s=None).register(source, pair.target)
+    searched = network_search().register(source, pair.target)
     assert not registered(reversed_pair, straight)
     assert registered(reversed_pair, searched), searched.warnings
     assert searched.source_heading_deg == 180.0
@@ -175,8 +225,9 @@ def test_a_loop_closed_driving_the_other_way_is_registered_at_180_degrees():
 
 @pytest.mark.ros
 def test_the_node_publishes_a_reversed_loop_closure_with_its_turn(harness_factory):
-    """Through the live node over Fast DDS (pair mode, outdoor preset): the reversed pair above is registered and
-    ``~/quality`` says which turn the heading search kept."""
+    """Through the live node over Fast DDS (pair mode, outdoor preset as shipped): the reversed pair above is
+    registered, and ``~/quality`` says which candidate the search kept (the network at 180 degrees, or the
+    rotation-invariant classical answer at the source's own heading)."""
     from flat_ros.ros.messages import matrix_from_pose
     from node_harness import stamp, wait_for
 
@@ -190,7 +241,8 @@ def test_the_node_publishes_a_reversed_loop_closure_with_its_turn(harness_factor
     harness.send_points("source", pair.source @ turn.T, stamp(10.0), "velodyne")
     assert wait_for(lambda: harness.messages("quality"), 120.0)
     verdict = harness.quality(stamp(10.0))
-    assert float(verdict["source_heading_deg"]) == 180.0, verdict
+    kept = (verdict["answer_from"], float(verdict["source_heading_deg"]))
+    assert kept in (("network", 180.0), ("kiss_matcher", 0.0)), verdict
     assert wait_for(lambda: harness.messages("pose"), 10.0), verdict
     T = matrix_from_pose(harness.messages("pose")[0].pose)
     assert rre_deg(T, truth) < 5.0 and rte(T, truth) < 2.0
@@ -200,10 +252,8 @@ def test_a_slide_along_a_street_is_corrected_by_a_further_hypothesis():
     """Test pair 1 300 056: the best RANSAC consensus slides the scan 6.7 m along the street; the next hypothesis of
     the same matches is the truth, and it lays more of the source onto the target."""
     pair = simulate_pair("outdoor", 1300056, (0.1, 0.95), separation_range_m=(10, 15))
-    one_hypothesis = FlatRegistrar("outdoor", overrides={"heading_search": {"hypotheses": 1, "scales": []}},
-                                   time_budget_s=None)
-    one = one_hypothesis.register(pair.source, pair.target)
-    three = FlatRegistrar("outdoor", time_budget_s=None).register(pair.source, pair.target)
+    one = network_search({"heading_search": {"hypotheses": 1, "scales": []}}).register(pair.source, pair.target)
+    three = network_search().register(pair.source, pair.target)
     assert not registered(pair, one)
     assert registered(pair, three), three.warnings
     assert three.source_heading_deg == 0.0
@@ -215,12 +265,29 @@ def test_a_corner_is_registered_by_the_finer_view():
     fits nearly as well as the truth; both clouds voxelised 1.15 times finer, with the source turned by 270
     degrees, give the truth, which fits best."""
     pair = simulate_pair("outdoor", 1300084, (0.1, 0.95), separation_range_m=(10, 15))
-    no_scales = FlatRegistrar("outdoor", overrides={"heading_search": {"scales": []}}, time_budget_s=None)
-    unscaled = no_scales.register(pair.source, pair.target)
-    scaled = FlatRegistrar("outdoor", time_budget_s=None).register(pair.source, pair.target)
+    unscaled = network_search({"heading_search": {"scales": []}}).register(pair.source, pair.target)
+    scaled = network_search().register(pair.source, pair.target)
     assert not registered(pair, unscaled) and unscaled.input_scale == 1.0
     assert registered(pair, scaled), scaled.warnings
     assert scaled.input_scale == 1.15 and scaled.source_heading_deg == 270.0
     assert any("both clouds scaled by 1.15" in w for w in scaled.warnings)
     assert scaled.to_dict()["input_scale"] == 1.15
     assert assess(scaled, QualityThresholds()).as_dict()["input_scale"] == 1.15
+
+
+def test_an_indoor_fragment_turned_the_other_way_is_registered_by_the_classical_candidate():
+    """Indoor preset, no budget: the first "match" test pair with its source turned by 150 degrees about a tilted
+    axis (a camera held upside down); the network alone misses it, the gate rejects that answer and the
+    rotation-invariant classical candidate registers it (the gate, fitted on simulated rooms, stays cautious)."""
+    from flat_ros.geometry.transforms import axis_angle_to_matrix
+
+    pair = simulate_pair("indoor", 1000000, (0.3, 0.9))
+    turn = np.eye(4)
+    turn[:3, :3] = axis_angle_to_matrix(np.radians(150.0) * np.array([1.0, 1.0, 0.5]) / 1.5)
+    turned = replace(pair, source=pair.source @ turn[:3, :3].T,
+                     T_target_source=pair.T_target_source @ np.linalg.inv(turn))
+    alone = FlatRegistrar("indoor", overrides=SEARCH_OFF).register(turned.source, turned.target)
+    result = FlatRegistrar("indoor", time_budget_s=None).register(turned.source, turned.target)
+    assert not registered(turned, alone) and not alone.accepted
+    assert registered(turned, result), result.warnings
+    assert result.heading_search["chosen"] == "kiss_matcher"

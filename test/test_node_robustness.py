@@ -156,12 +156,13 @@ def test_out_of_memory_falls_back_to_fewer_points(harness_factory, room: Room) -
 
 
 def test_out_of_range_parameters_are_refused(ros_context, harness_factory) -> None:
-    # the last: the default (indoor) preset has no turns or scales to search
+    # the last: the indoor_paper preset has no turns, scales or classical candidate to search
     for bad, message in [({"queue_size": 0}, "queue_size"), ({"mode": "odometry"}, "mode is 'odometry'"),
                          ({"min_inlier_ratio": 1.5}, "min_inlier_ratio"), ({"device": "tpu"}, "device"),
                          ({"range_crop_min": 5.0, "range_crop_max": 2.0}, "range_crop_min"),
                          ({"heading_search_below_confidence": 2.0}, "heading_search_below_confidence"),
-                         ({"heading_search_below_confidence": 0.05}, "angles_deg and scales are empty")]:
+                         ({"preset": "indoor_paper", "heading_search_below_confidence": 0.05},
+                          "angles_deg and scales are empty")]:
         with pytest.raises(ValueError, match=message):
             RegistrationNode(context=ros_context, namespace="/bad",
                              parameter_overrides=[Parameter(k, value=v) for k, v in bad.items()])

@@ -54,7 +54,9 @@ def test_a_small_budget_stops_the_search_and_says_so(doubtful_pair, first_only):
 
 
 def test_without_a_budget_the_search_weighs_every_view(doubtful_pair):
-    result = FlatRegistrar("outdoor", time_budget_s=None).register(doubtful_pair.source, doubtful_pair.target)
+    """No budget and no calibration (whose gate would end the search at a trusted winner): every view runs."""
+    result = FlatRegistrar("outdoor", time_budget_s=None, use_calibration=False).register(doubtful_pair.source,
+                                                                                          doubtful_pair.target)
     progress = result.heading_search
     assert not progress["stopped_by_budget"] and progress["views_run"] == progress["views_total"] == 8
     assert progress["candidates_scored"] + progress["candidates_pruned"] >= 8
@@ -62,7 +64,7 @@ def test_without_a_budget_the_search_weighs_every_view(doubtful_pair):
 
 
 def test_the_preset_budget_is_read_and_checked():
-    assert FlatRegistrar("outdoor").time_budget_s == time_budget_from_config({"time_budget_s": 4.5}) == 4.5
+    assert FlatRegistrar("outdoor").time_budget_s == time_budget_from_config({"time_budget_s": 1.5}) == 1.5
     assert time_budget_from_config({}) is None and checked_time_budget(None) is None
     for bad in (-1.0, float("nan"), float("inf"), "soon", True):
         with pytest.raises(ValueError, match="time_budget_s"):
@@ -99,3 +101,13 @@ def test_register_json_reports_the_budget_p_correct_and_the_verdict(doubtful_pai
     bad = subprocess.run([sys.executable, "-m", "flat_ros.cli", "register", "a.npy", "b.npy", "--time-budget", "-1"],
                          capture_output=True, text=True, timeout=120, check=False)
     assert bad.returncode == 2 and "--time-budget" in bad.stderr
+
+
+def test_the_classical_candidate_sees_capped_clouds():
+    """KISS-Matcher gets at most refinement.max_points of a huge cloud (the same seeded subset every call)."""
+    registrar = FlatRegistrar("outdoor", use_calibration=False)
+    huge = np.random.default_rng(4).uniform(0.0, 100.0, (120_000, 3))
+    capped = registrar._capped(huge)
+    assert len(capped) == registrar.cfg["refinement"]["max_points"] == 50_000
+    np.testing.assert_array_equal(capped, registrar._capped(huge))
+    assert registrar._capped(huge[:1000]) is not None and len(registrar._capped(huge[:1000])) == 1000

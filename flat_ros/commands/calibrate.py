@@ -28,8 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sequences", default=None,
                         help="directory of posed sequences (<name>/meta.json with roles.train, poses.txt, scans/): "
                              "pairs are mined from their train ranges only")
-    parser.add_argument("--mined-per-sequence", type=int, default=12,
-                        help="most mined pairs per sequence (default 12)")
+    parser.add_argument("--mined-per-sequence", type=int, default=40,
+                        help="most mined pairs per sequence (default 40)")
     parser.add_argument("--rows", default=None, help="also write every fitting pair's evidence and label (JSON)")
     parser.add_argument("--device", default="cpu", help="auto | cpu | cuda (default cpu)")
     add_time_budget_argument(parser)
@@ -37,16 +37,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Collect the fitting answers, fit, choose min_p_correct, write the file and print its summary."""
-    from flat_ros.registration.calibration import calibration_path
-    from flat_ros.registration.calibration_fit import (PROTOCOL_OF_KIND, SIM_SEED, collect, fit_rows,
-                                                       mined_sequence_pairs, simulator_pairs)
+    from flat_ros.registration.calibration import calibration_path, success_protocol
+    from flat_ros.registration.calibration_fit import (SIM_SEED, collect, fit_rows, mined_sequence_pairs,
+                                                       simulator_pairs)
     from flat_ros.registration.flat_registrar import FlatRegistrar
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    registrar = FlatRegistrar(args.preset, weights=args.weights, device=args.device, time_budget_s=args.time_budget)
+
+    def build(overrides: dict | None = None) -> FlatRegistrar:
+        return FlatRegistrar(args.preset, weights=args.weights, device=args.device, time_budget_s=args.time_budget,
+                             overrides=overrides, use_calibration=False)
+
+    registrar = build()
+    if registrar.heading_search.enabled:   # in use the gate starts the search, so search every fitting pair
+        registrar = build({"heading_search": {"below_confidence": 1.0}})
     if registrar.weights_path is None:
         raise ValueError("calibrate needs trained weights: the preset names none and --weights is not given")
-    kind = "outdoor" if registrar.heading_search.enabled or "outdoor" in str(registrar.cfg["preset"]) else "indoor"
+    protocol = success_protocol(registrar.cfg)
+    kind = "outdoor" if protocol == "kitti" else "indoor"
     count = DEFAULT_SIM_PAIRS[kind] if args.sim_pairs is None else args.sim_pairs
     if count < 0 or args.mined_per_sequence < 1:
         raise ValueError("--sim-pairs must be >= 0 and --mined-per-sequence >= 1")
@@ -57,14 +65,15 @@ def run(args: argparse.Namespace) -> int:
     description = (f"{count} {kind} simulator pairs from seed {SIM_SEED} (flat_ros.registration.calibration_fit)"
                    + (f" and {len(mined)} pairs mined from the train ranges of {args.sequences}" if mined else "")
                    + f"; preset {registrar.cfg['preset']}, time budget {registrar.time_budget_s} s")
-    rows = collect(registrar, chain(simulator_pairs(kind, count), mined), PROTOCOL_OF_KIND[kind])
-    model = fit_rows(rows, registrar, PROTOCOL_OF_KIND[kind], description, mining)
+    rows = collect(registrar, chain(simulator_pairs(kind, count), mined), protocol)
+    model = fit_rows(rows, registrar, protocol, description, mining)
     out = Path(args.out) if args.out else calibration_path(registrar.weights_path)
     model.save(out)
     if args.rows:
         Path(args.rows).write_text(json.dumps(rows, indent=1) + "\n", encoding="utf-8")
     data = model.data
-    print(f"calibration written to {out}: {data['pairs']} pairs ({data['right']} right), min_p_correct "
-          f"{model.min_p_correct:.4f} accepts {data['right_accepted']} right and {data['accepted_wrong']} wrong; "
+    print(f"calibration written to {out}: {data['pairs']} pairs, {data['answers']} answers ({data['right']} right), "
+          f"min_p_correct {model.min_p_correct:.4f} accepts {data['right_accepted']} right and "
+          f"{data['accepted_wrong']} wrong; "
           f"ECE on the fitting pairs {data['ece_fitting']:.3f}; {time.perf_counter() - start:.0f} s")
     return 0

@@ -13,7 +13,10 @@ labelled data. ``p_correct`` is the probability that the answer meets the preset
   a flipped candidate fits almost as well as the truth: a small margin is the signature of ambiguity;
 * ``icp_translation`` / ``icp_rotation``: how far the refinement moved the learned estimate (in voxels, degrees);
 * ``overlap_gap``: how far the overlap head's predicted share of overlapping source superpoints is from ``fit``;
-* ``log_covariance``: log10 of the largest eigenvalue of the pose covariance (a degenerate fit is large).
+* ``log_covariance``: log10 of the largest eigenvalue of the pose covariance (a degenerate fit is large);
+* ``slide_margin``: ``fit`` minus the best fit of the answer moved just beyond the success tolerance (LiDAR: 2 m
+  along x or y, 5 deg about z; indoor: 0.2 m along x, y or z). When a wrong answer that close fits as well, the
+  clouds cannot tell the answer from a wrong one: a street or a corridor seen by scans that slide along it.
 
 The model is logistic regression on the standardised features, fitted with an L2 penalty; the coefficients of the
 main evidence (``MONOTONE``) are held non-negative, so ``p_correct`` never falls when the fit, the margin or the
@@ -33,21 +36,26 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from flat_ros.evaluation.metrics import PROTOCOLS
 from flat_ros.geometry.transforms import rotation_error_deg
 
 FEATURES = ("log_inliers", "inlier_ratio", "fit", "margin", "icp_translation", "icp_rotation", "overlap_gap",
-            "log_covariance")
+            "log_covariance", "slide_margin")
 #: Features whose coefficient is held >= 0: more of this evidence never lowers p_correct.
-MONOTONE = ("log_inliers", "inlier_ratio", "fit", "margin")
+MONOTONE = ("log_inliers", "inlier_ratio", "fit", "margin", "slide_margin")
 #: Two answers are the same (not a runner-up) when they differ by less than this rotation and this many voxels.
 DISTINCT_ROTATION_DEG = 5.0
 DISTINCT_TRANSLATION_VOXELS = 4.0
-FORMAT = "flat_ros.calibration/1"
+FORMAT = "flat_ros.calibration/2"
 SUFFIX = ".calibration.json"
 
 
 class CalibrationError(ValueError):
     """A calibration file that is missing, unreadable or does not describe a model of FEATURES."""
+
+
+class OutdatedCalibrationError(CalibrationError):
+    """A calibration file of an earlier format (other features): usable by nothing, to be refitted."""
 
 
 @dataclass(frozen=True)
@@ -62,6 +70,7 @@ class Evidence:
     icp_rotation: float
     overlap_gap: float
     log_covariance: float
+    slide_margin: float
 
     def as_vector(self) -> np.ndarray:
         """The features in FEATURES order."""
@@ -74,14 +83,46 @@ class Evidence:
 
 def gather_evidence(inliers: int, inlier_ratio: float, fit: float, runner_up_fit: float, icp_translation: float,
                     icp_rotation_deg: float, predicted_overlap: float, covariance: np.ndarray,
-                    voxel_size: float) -> Evidence:
-    """Evidence from the raw figures of a result (``runner_up_fit`` 0 when there is no distinct runner-up)."""
+                    voxel_size: float, slid_fit: float) -> Evidence:
+    """Evidence from the raw figures of a result (``runner_up_fit`` 0 when there is no distinct runner-up;
+    ``slid_fit``: the best fit of the answer moved by the success tolerance, :func:`tolerance_moves`)."""
     eigen = np.linalg.eigvalsh(0.5 * (np.asarray(covariance, dtype=float) + np.asarray(covariance, dtype=float).T))
     largest = float(np.max(eigen)) if np.isfinite(eigen).all() else 1e3
     return Evidence(log_inliers=math.log1p(max(inliers, 0)), inlier_ratio=float(inlier_ratio), fit=float(fit),
                     margin=float(fit - runner_up_fit), icp_translation=float(icp_translation / voxel_size),
                     icp_rotation=float(icp_rotation_deg), overlap_gap=abs(float(predicted_overlap) - float(fit)),
-                    log_covariance=math.log10(max(largest, 1e-12)))
+                    log_covariance=math.log10(max(largest, 1e-12)), slide_margin=float(fit - slid_fit))
+
+
+def success_protocol(cfg: dict[str, Any]) -> str:
+    """The success criterion p_correct estimates for a preset: its ``protocol`` key (``kitti``: RRE < 5 deg and
+    RTE < 2 m; ``3dmatch``: RMSE < 0.2 m), or for a preset without one ``kitti`` when its name says outdoor."""
+    protocol = cfg.get("protocol") or ("kitti" if "outdoor" in str(cfg.get("preset", "")) else "3dmatch")
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {sorted(PROTOCOLS)}, got {protocol!r}")
+    return str(protocol)
+
+
+def tolerance_moves(protocol: str) -> list[np.ndarray]:
+    """Rigid moves (4x4, applied on the target side) that carry an answer just beyond the protocol's success
+    tolerance: along each horizontal axis by the largest translation error (and about z by the largest rotation
+    error) for LiDAR; along each axis by the largest RMSE indoors (where the sensor has no up axis)."""
+    criterion = PROTOCOLS[protocol]
+    moves = []
+    shift = criterion.max_rte if criterion.max_rte is not None else criterion.max_rmse
+    axes = (0, 1) if criterion.max_rre_deg is not None else (0, 1, 2)
+    for axis in axes:
+        for sign in (-1.0, 1.0):
+            move = np.eye(4)
+            move[axis, 3] = sign * float(shift)
+            moves.append(move)
+    if criterion.max_rre_deg is not None:
+        for sign in (-1.0, 1.0):
+            angle = math.radians(sign * criterion.max_rre_deg)
+            move = np.eye(4)
+            move[:2, :2] = [[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]]
+            moves.append(move)
+    return moves
 
 
 def distinct(T_a: np.ndarray, T_b: np.ndarray, voxel_size: float) -> bool:
@@ -154,6 +195,10 @@ class CalibrationModel:
             document = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
             raise CalibrationError(f"calibration file {path} cannot be read: {error}") from None
+        if isinstance(document, dict) and str(document.get("format", "")).startswith(FORMAT.split("/")[0] + "/") \
+                and document.get("format") != FORMAT:
+            raise OutdatedCalibrationError(f"calibration file {path} is a {document['format']} document, not "
+                                           f"{FORMAT}")
         if not isinstance(document, dict) or document.get("format") != FORMAT:
             raise CalibrationError(f"calibration file {path} is not a {FORMAT} document")
         document.pop("format")
@@ -180,16 +225,21 @@ def checked_min_p_correct(value: Any) -> float | None:
 
 
 def load_for_weights(weights: str | Path | None) -> tuple[CalibrationModel | None, str]:
-    """The calibration stored next to ``weights`` and a warning for the result: none without weights or without a
-    file (p_correct is then unavailable), or one saying the file was fitted for other weights (it is used, but its
-    probabilities may be off). A file that exists but is not a model raises CalibrationError."""
+    """The calibration stored next to ``weights`` and a warning for the result: none without weights, without a
+    file or with a file of an earlier format (p_correct is then unavailable), or one saying the file was fitted for
+    other weights (it is used, but its probabilities may be off). A file that exists but is not a model raises
+    CalibrationError."""
     if weights is None:
         return None, ""
     path = calibration_path(weights)
     if not path.is_file():
         return None, (f"no calibration {path.name} next to the weights: p_correct is not available and the "
                       "min_p_correct gate is off (fit one with flat-ros calibrate)")
-    model = CalibrationModel.load(path)
+    try:
+        model = CalibrationModel.load(path)
+    except OutdatedCalibrationError as error:
+        return None, (f"{error}: p_correct is not available and the min_p_correct gate is off until it is refitted "
+                      "(flat-ros calibrate)")
     digest = file_sha256(weights)
     if model.weights_sha256 != digest:
         return model, (f"calibration {path.name} was fitted for other weights (sha256 {model.weights_sha256[:12]}, "

@@ -5,9 +5,10 @@ the logistic model and choose ``min_p_correct``.
 The fitting pairs, all deterministic:
 
 * simulator pairs of the preset's kind from seed ``SIM_SEED`` on (700 000+: the synthetic test sets use seeds
-  >= 1 000 000 and the selection sets 600 000+). Outdoor pairs lie 5-50 m apart, every ``TURN_EVERY``-th has its
-  source turned about z by a random angle (as a sharp turn or a loop closed the other way) so that the heading
-  search and its failures are represented; indoor pairs span 10-90 % overlap;
+  >= 1 000 000 and the selection sets 600 000+). Outdoor pairs lie 5-50 m apart, indoor pairs span 10-90 % overlap;
+  every ``TURN_EVERY``-th has its source turned, outdoors about z by a random angle (as a sharp turn or a loop
+  closed the other way), indoors by a random rotation (a camera held any way), so that the search and its
+  failures are represented;
 * every ``UNRELATED_EVERY``-th simulator pair has its target replaced by the target of another scene: no answer is
   right, the signature of a wrong loop-closure candidate;
 * outdoor only, with ``--sequences``: pairs mined (:func:`flat_ros.data.mining.mine_pairs`, ICP-verified pseudo
@@ -29,7 +30,7 @@ import numpy as np
 from flat_ros.data.mining import mine_pairs
 from flat_ros.data.simulator import simulate_pair
 from flat_ros.evaluation.metrics import PROTOCOLS, registration_rmse, rre_deg, rte
-from flat_ros.geometry.transforms import apply_transform
+from flat_ros.geometry.transforms import apply_transform, random_rotation
 from flat_ros.registration.calibration import (FEATURES, CalibrationModel, choose_min_p_correct,
                                                expected_calibration_error, file_sha256, fit_logistic)
 from flat_ros.registration.flat_registrar import FlatRegistrar
@@ -41,7 +42,6 @@ TURN_EVERY = 3
 UNRELATED_EVERY = 6
 #: The other scene an unrelated pair's target comes from: this far in seeds (still below the test sets' 1e6).
 UNRELATED_SEED_OFFSET = 50_000
-PROTOCOL_OF_KIND = {"indoor": "3dmatch", "outdoor": "kitti"}
 OUTDOOR_SEPARATION_M = (5.0, 50.0)
 MINED_SEPARATION_M = (3.0, 25.0)
 
@@ -69,9 +69,9 @@ def simulator_pairs(kind: str, count: int, seed: int = SIM_SEED) -> Iterator[Lab
             other = simulate_pair(kind, seed + i + UNRELATED_SEED_OFFSET, (0.1, 0.9), **extra)
             yield LabelledPair(f"sim-{kind}-{seed + i}-unrelated", "simulator_unrelated", source, other.target, None)
             continue
-        if kind == "outdoor" and i % TURN_EVERY == TURN_EVERY - 1:
+        if i % TURN_EVERY == TURN_EVERY - 1:
             turn = np.eye(4)
-            turn[:3, :3] = yaw_rotation(angle)
+            turn[:3, :3] = yaw_rotation(angle) if kind == "outdoor" else random_rotation(rng)
             source, T, origin = apply_transform(turn, source), T @ np.linalg.inv(turn), "simulator_turned"
         yield LabelledPair(f"sim-{kind}-{seed + i}", origin, source, pair.target, T)
 
@@ -127,23 +127,39 @@ def is_right(protocol: str, T: np.ndarray, truth: np.ndarray | None, source: np.
 
 def collect(registrar: FlatRegistrar, pairs: Iterator[LabelledPair] | list[LabelledPair], protocol: str,
             progress: Callable[[str], None] = LOG.info) -> list[dict]:
-    """Register every pair; one row per pair: name, origin, right, success, seconds and the evidence (None for a
-    failure: its p_correct is 0 by definition, it takes no part in the fit)."""
+    """Register every pair twice: its first estimate alone (what the preset returns when the gate trusts it) and
+    with the heading search (what it returns otherwise; the second row is left out when the search did not run,
+    as it would repeat the first). One row per answer: name, origin, answer ("first" or "searched"), right,
+    success, seconds and the evidence (None for a failure: its p_correct is 0 by definition, it takes no part in
+    the fit). ``registrar`` must be built with ``use_calibration=False``: the answers must not depend on the
+    calibration being fitted."""
+    if registrar.calibration is not None:
+        raise ValueError("collect needs a registrar built with use_calibration=False")
+    budget = registrar.time_budget_s
     rows = []
-    for pair in pairs:
-        start = time.perf_counter()
-        result = registrar.register(pair.source, pair.target)
-        right = is_right(protocol, result.T_target_source, pair.T_target_source, pair.source, result.success)
-        rows.append({"name": pair.name, "origin": pair.origin, "right": right, "success": result.success,
-                     "seconds": time.perf_counter() - start, "evidence": result.evidence})
-        progress(f"{pair.name}: {'right' if right else 'wrong'} ({rows[-1]['seconds']:.1f} s)")
+    try:
+        for pair in pairs:
+            for answer in ("first", "searched"):
+                registrar.time_budget_s = 0.0 if answer == "first" else budget
+                start = time.perf_counter()
+                result = registrar.register(pair.source, pair.target)
+                seconds = time.perf_counter() - start
+                if answer == "searched" and result.heading_search is None:
+                    continue
+                right = is_right(protocol, result.T_target_source, pair.T_target_source, pair.source,
+                                 result.success)
+                rows.append({"name": pair.name, "origin": pair.origin, "answer": answer, "right": right,
+                             "success": result.success, "seconds": seconds, "evidence": result.evidence})
+                progress(f"{pair.name} ({answer}): {'right' if right else 'wrong'} ({seconds:.1f} s)")
+    finally:
+        registrar.time_budget_s = budget
     return rows
 
 
 def fit_rows(rows: list[dict], registrar: FlatRegistrar, protocol: str, description: str,
              extra_counts: dict | None = None, l2: float = 1.0) -> CalibrationModel:
     """The calibration model fitted on the successful rows, with ``min_p_correct`` chosen on them and the counts
-    (per origin: pairs, successes, right) in ``data``."""
+    (pairs, answers, successes, right; per origin: answers and right) in ``data``."""
     usable = [row for row in rows if row["evidence"] is not None]
     X = np.array([[row["evidence"][name] for name in FEATURES] for row in usable], dtype=np.float64)
     y = np.array([row["right"] for row in usable], dtype=bool)
@@ -159,13 +175,14 @@ def fit_rows(rows: list[dict], registrar: FlatRegistrar, protocol: str, descript
     origins = sorted({row["origin"] for row in rows})
     model.data = {
         "description": description,
-        "pairs": len(rows), "successes": len(usable), "right": int(y.sum()),
-        "per_origin": {origin: {"pairs": sum(r["origin"] == origin for r in rows),
+        "pairs": len({row["name"] for row in rows}), "answers": len(rows), "successes": len(usable),
+        "right": int(y.sum()),
+        "per_origin": {origin: {"answers": sum(r["origin"] == origin for r in rows),
                                 "right": sum(r["right"] for r in rows if r["origin"] == origin)} for origin in origins},
         "accepted": int(accepted.sum()), "accepted_wrong": int(np.sum(accepted & ~y)),
         "right_accepted": int(np.sum(accepted & y)),
         "ece_fitting": expected_calibration_error(p, y),
-        "median_seconds_per_pair": float(np.median([r["seconds"] for r in rows])) if rows else math.nan,
+        "median_seconds_per_answer": float(np.median([r["seconds"] for r in rows])) if rows else math.nan,
         **({"mining": extra_counts} if extra_counts else {}),
     }
     return model

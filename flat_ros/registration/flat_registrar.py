@@ -1,6 +1,6 @@
 """FLAT behind the common Registrar interface: validation, preprocessing, the network, robust estimation and
-optional ICP refinement (and, on doubtful outdoor pairs, a heading search), with per-stage timings and a result
-that is never NaN.
+optional ICP refinement (and, on answers the calibrated gate rejects, a search over further candidates), with
+per-stage timings and a result that is never NaN.
 """
 from __future__ import annotations
 
@@ -18,13 +18,14 @@ from flat_ros.geometry.pyramid import Pyramid, build_pyramid
 from flat_ros.model.checkpoint import load_weights
 from flat_ros.model.flat import FLAT
 from flat_ros.registration.calibration import (Evidence, checked_min_p_correct, distinct, gather_evidence,
-                                               load_for_weights)
+                                               load_for_weights, success_protocol, tolerance_moves)
 from flat_ros.registration.estimation import estimate_transform, sequential_estimates
+from flat_ros.registration.factory import build_registrar
 from flat_ros.registration.heading_search import (Deadline, FitScorer, HeadingSearch, SearchProgress,
                                                   checked_time_budget, rotated_pyramid, time_budget_from_config,
                                                   yaw_rotation)
 from flat_ros.registration.refine import refine, verification_settings
-from flat_ros.registration.result import Correspondences, RefinementInfo, RegistrationResult
+from flat_ros.registration.result import COVARIANCE_CAP, Correspondences, RefinementInfo, RegistrationResult
 from flat_ros.registration.validation import InvalidCloudError, clean_cloud, degeneracy
 from flat_ros.utils.concurrency import PairRunner, intra_op_threads, usable_cores
 from flat_ros.utils.timing import StageTimer
@@ -83,6 +84,9 @@ class _Estimate:
     hypothesis: int = 0   # 0: the best RANSAC consensus of its heading's matches, k: the (k+1)-th (sequential)
     scale: float = 1.0    # the scale both clouds were shown to the network at (heading search)
     predicted_overlap: float = 0.0   # the overlap head's mean score over the source superpoints of its view
+    proposer: str = "flat"   # "flat", or the classical registration whose transform was refined (heading search)
+    #: The calibration's evidence once computed, with the number of answers weighed when it was (answers only grow).
+    evidence_cache: tuple[int, Evidence] | None = None
 
     @classmethod
     def failed(cls, reason: str, heading_deg: float, warnings: list[str] | None = None) -> _Estimate:
@@ -111,6 +115,8 @@ class _Hypothesis:
     heading_deg: float
     index: int
     scale: float
+    proposer: str = "flat"   # who proposed the transform: the network's matches, or a classical registration
+    paid_for: bool = False   # computed at a cost beyond its RANSAC (the classical answer): refined even past the budget
 
 
 class FlatRegistrar:
@@ -120,11 +126,14 @@ class FlatRegistrar:
 
     def __init__(self, preset: str = "indoor", weights: str | Path | None = None, device: str = "auto",
                  refine: str | None = None, overrides: dict[str, Any] | None = None, seed: int = 0,
-                 parallel_clouds: bool | None = None, time_budget_s: float | None | str = "preset") -> None:
+                 parallel_clouds: bool | None = None, time_budget_s: float | None | str = "preset",
+                 use_calibration: bool = True) -> None:
         """``refine``: the ICP refinement (None = the preset's ``refinement.method``). ``parallel_clouds``: process
         the two clouds side by side on two CPU threads, PyTorch's intra-op threads set to one meanwhile (same
         results; None = on a CPU device with at least two usable cores). ``time_budget_s``: seconds per pair after
-        which the heading search adds no candidate ("preset": the preset's ``time_budget_s``; None: no limit)."""
+        which the heading search adds no candidate ("preset": the preset's ``time_budget_s``; None: no limit).
+        ``use_calibration``: load the calibration stored next to the weights (False: p_correct is not computed and
+        the search follows the confidence alone, as ``flat-ros calibrate`` needs to fit a new one)."""
         self.cfg = load_config(preset, overrides)
         self.time_budget_s = (time_budget_from_config(self.cfg) if time_budget_s == "preset"
                               else checked_time_budget(time_budget_s))
@@ -136,6 +145,13 @@ class FlatRegistrar:
         if refine != "none":   # a preset from before verification existed fails here, not on the first pair
             verification_settings(self.cfg["refinement"])
         self.heading_search = HeadingSearch.from_config(self.cfg)
+        self.classical = None
+        if self.heading_search.enabled and self.heading_search.classical is not None:
+            try:
+                self.classical = build_registrar(self.heading_search.classical, preset)
+            except ImportError as error:   # an optional dependency: the network's candidates still run
+                LOG.warning("flat_ros: heading_search.classical %s is not installed (%s): the search goes on "
+                            "without it", self.heading_search.classical, error)
         self.seed = seed
         self.torch_device = select_device(device)
         self.device = str(self.torch_device)
@@ -151,7 +167,8 @@ class FlatRegistrar:
         else:
             LOG.warning("flat_ros: %s (preset %s)", UNTRAINED_WARNING, self.cfg["preset"])
         self.model.to(self.torch_device).eval()
-        self.calibration, self.calibration_warning = load_for_weights(path)
+        self.tolerance_moves = tolerance_moves(success_protocol(self.cfg))
+        self.calibration, self.calibration_warning = load_for_weights(path) if use_calibration else (None, "")
         if self.calibration_warning:
             LOG.warning("flat_ros: %s", self.calibration_warning)
         preset_gate = checked_min_p_correct(self.cfg.get("min_p_correct"))
@@ -244,7 +261,8 @@ class FlatRegistrar:
 
     def _finish(self, src: np.ndarray, tgt: np.ndarray, matches: _Matches,
                 estimate: tuple[np.ndarray, np.ndarray, float] | None, initial_guess: np.ndarray | None,
-                timer: StageTimer, heading_deg: float = 0.0, hypothesis: int = 0, scale: float = 1.0) -> _Estimate:
+                timer: StageTimer, heading_deg: float = 0.0, hypothesis: int = 0, scale: float = 1.0,
+                proposer: str = "flat") -> _Estimate:
         """One estimate refined (or, when it failed, ICP from the initial guess) and scored."""
         corr, patch = matches.corr, matches.patch
         if estimate is None and (initial_guess is None or self.refine_method == "none"):
@@ -278,13 +296,14 @@ class FlatRegistrar:
         inliers = int(inlier_mask.sum())
         confidence = float(inliers / max(len(corr), 1)) * min(1.0, inliers / 50.0)
         return _Estimate(heading_deg, warnings, "", corr, inlier_mask, inlier_rmse, T_learned, T_final, refinement,
-                         confidence, patch, hypothesis, scale, matches.predicted_overlap)
+                         confidence, patch, hypothesis, scale, matches.predicted_overlap, proposer)
 
     def _hypotheses(self, first: _Estimate, first_matches: _Matches, src: np.ndarray, tgt: np.ndarray,
                     pyr_src: Pyramid, pyr_tgt: Pyramid, timer: StageTimer, notes: list[str], deadline: Deadline,
                     progress: SearchProgress) -> Iterator[_Hypothesis]:
         """What the heading search weighs against the first estimate, lazily: the further RANSAC hypotheses of its
-        matches, then up to ``hypotheses`` of each other view's (turned source, scaled clouds); no further network
+        matches, the classical registration's answer (with its own matches as the correspondences), then up to
+        ``hypotheses`` of each other view's (turned source, scaled clouds); no further network
         pass or RANSAC once ``deadline`` has passed (``progress`` says so). The target's encoding at each scale is
         computed once and shared by every turn of the source. None starts from the initial guess: the first
         estimate already did when its learned estimate failed. A scale whose clouds cannot be prepared (too many
@@ -299,6 +318,22 @@ class FlatRegistrar:
                 further = sequential_estimates(first.corr, first.patch, cfg, count - 1, [first.T_learned], self.seed)
             for k, estimate in enumerate(further, start=1):
                 yield _Hypothesis(first_matches, estimate, 0.0, k, 1.0)
+        if self.classical is not None:
+            if deadline.spent():
+                progress.stopped_by_budget = True
+                return
+            with timer.stage("classical"):
+                try:   # on clouds capped as the refinement's, so that a huge input cannot make it run for minutes
+                    proposal = self.classical.register(*(self._capped(cloud) for cloud in (src, tgt)))
+                except (RuntimeError, ValueError) as error:   # its failure must not cost the network's answers
+                    proposal = RegistrationResult.failed(f"{self.classical.name} raised {error}", self.classical.name)
+            if proposal.success:   # its own matches support it, counted at the network's RANSAC distance
+                T, corr = proposal.T_target_source, proposal.correspondences
+                inliers, rmse = corr.consensus(T, float(cfg["ransac_distance"]))
+                matches = _Matches(corr, np.arange(len(corr)), None, first_matches.predicted_overlap)
+                yield _Hypothesis(matches, (T, inliers, rmse), 0.0, 0, 1.0, self.classical.name, paid_for=True)
+            else:
+                notes.append(f"heading search: the {self.classical.name} candidate failed: {proposal.reason}")
         pyramids = {1.0: (pyr_src, pyr_tgt)}
         encodings = {1.0: first_matches.target_encoding}
         for scale, angle in self.heading_search.views():
@@ -326,6 +361,12 @@ class FlatRegistrar:
             for k, estimate in enumerate(estimates):
                 yield _Hypothesis(matches, estimate, angle, k, scale)
 
+    def _capped(self, cloud: np.ndarray) -> np.ndarray:
+        """``cloud`` as the classical candidate sees it: at most ``refinement.max_points`` points (a seeded
+        subset; all of them without that key)."""
+        cap = self.cfg["refinement"].get("max_points")
+        return cap_points(cloud, int(cap), seed=self.seed) if cap and len(cloud) > int(cap) else cloud
+
     def _search_headings(self, first: _Estimate, first_matches: _Matches, src: np.ndarray, tgt: np.ndarray,
                          pyr_src: Pyramid, pyr_tgt: Pyramid, timer: StageTimer, deadline: Deadline
                          ) -> tuple[_Estimate, SearchProgress, list[np.ndarray]]:
@@ -333,7 +374,8 @@ class FlatRegistrar:
         ``min_fit_gain`` (any that succeeds when the first failed), and how far the search got; see
         :mod:`heading_search`. A hypothesis is refined only if it could win: its fit at ICP's correspondence
         distance (the farthest ICP looks) must beat the fit to beat. Once ``deadline`` has passed no candidate is
-        added and the best so far is kept. The third value lists the final transforms of every answer weighed
+        added and the best so far is kept; with a calibration, the search also ends at the first winning candidate
+        the default gate accepts. The third value lists the final transforms of every answer weighed
         (the first estimate's included), from which the calibration's runner-up is drawn."""
         search = self.heading_search
         progress = SearchProgress(views_total=1 + len(search.views()), views_run=1)
@@ -347,7 +389,7 @@ class FlatRegistrar:
         answers = [] if first.failure else [first.T_final]
         for hypothesis in self._hypotheses(first, first_matches, src, tgt, pyr_src, pyr_tgt, timer, notes, deadline,
                                            progress):
-            if deadline.spent():
+            if deadline.spent() and not hypothesis.paid_for:
                 progress.stopped_by_budget = True
                 break
             to_beat = max(best_fit, -1.0 if first_fit is None else first_fit + search.min_fit_gain)
@@ -357,7 +399,7 @@ class FlatRegistrar:
                 progress.candidates_pruned += 1
                 continue
             candidate = self._finish(src, tgt, hypothesis.matches, hypothesis.estimate, None, timer,
-                                     hypothesis.heading_deg, hypothesis.index, hypothesis.scale)
+                                     hypothesis.heading_deg, hypothesis.index, hypothesis.scale, hypothesis.proposer)
             if candidate.failure:
                 continue
             progress.candidates_scored += 1
@@ -366,6 +408,10 @@ class FlatRegistrar:
                 fit = scorer.fit(candidate.T_final)
             if fit > best_fit:
                 best, best_fit = candidate, fit
+                wins = first_fit is None or fit > first_fit + search.min_fit_gain
+                if wins and self._trusted(self._evidence(candidate, answers, pyr_src, pyr_tgt, timer)):
+                    progress.stopped_when_trusted = True
+                    break
         if progress.stopped_by_budget:
             notes.append(f"time budget of {deadline.budget_s:g} s spent ({deadline.elapsed():.2f} s): the heading "
                          f"search stopped after {progress.views_run} of {progress.views_total} network views and "
@@ -374,21 +420,28 @@ class FlatRegistrar:
             first.warnings += notes
             return first, progress, answers
         straight = "failed" if first_fit is None else (f"confidence {first.confidence:.4f}, fit {first_fit:.3f}")
-        which = (f"the source turned {best.heading_deg:g} deg about z" if best.heading_deg
-                 else "the source at its own heading")
-        if best.scale != 1.0:
-            which += f", both clouds scaled by {best.scale:g}"
-        best.warnings.insert(0, f"heading search: RANSAC hypothesis {best.hypothesis + 1} with {which} fits "
-                                f"{best_fit:.3f} of it within {search.fit_radius:g} m; the first estimate "
-                                f"({straight}) is replaced")
+        if best.proposer != "flat":
+            which = f"the {best.proposer} estimate, refined,"
+        else:
+            which = (f"RANSAC hypothesis {best.hypothesis + 1} with the source turned {best.heading_deg:g} deg about z"
+                     if best.heading_deg else f"RANSAC hypothesis {best.hypothesis + 1} with the source at its own "
+                     "heading")
+            if best.scale != 1.0:
+                which += f", both clouds scaled by {best.scale:g}"
+        progress.chosen = "network" if best.proposer == "flat" else best.proposer
+        best.warnings.insert(0, f"heading search: {which} fits {best_fit:.3f} of the source within "
+                                f"{search.fit_radius:g} m; the first estimate ({straight}) is replaced")
         best.warnings += notes
         return best, progress, answers
 
-    def _evidence(self, chosen: _Estimate, answers: list[np.ndarray], result: RegistrationResult,
-                  pyr_src: Pyramid, pyr_tgt: Pyramid, timer: StageTimer) -> Evidence:
-        """The calibration's evidence for the chosen answer (:mod:`flat_ros.registration.calibration`): its fit at
-        half the input voxel, and the runner-up's among the other answers weighed and the next RANSAC hypothesis
-        of its matches (one more RANSAC, no refinement)."""
+    def _evidence(self, chosen: _Estimate, answers: list[np.ndarray], pyr_src: Pyramid, pyr_tgt: Pyramid,
+                  timer: StageTimer) -> Evidence:
+        """The calibration's evidence for an answer (:mod:`flat_ros.registration.calibration`): its fit at half the
+        input voxel, the runner-up's among the other answers weighed and the next RANSAC hypothesis of its matches
+        (one more RANSAC, no refinement), and the best fit of the answer moved by the success tolerance. Computed
+        once per answer and number of answers weighed."""
+        if chosen.evidence_cache is not None and chosen.evidence_cache[0] == len(answers):
+            return chosen.evidence_cache[1]
         voxel = float(self.cfg["preprocessing"]["voxel_size"])
         with timer.stage("calibration"):
             scorer = FitScorer(pyr_src.points[0].cpu().numpy(), pyr_tgt.points[0].cpu().numpy(), 0.5 * voxel)
@@ -399,11 +452,30 @@ class FlatRegistrar:
                            if distinct(estimate[0], chosen.T_final, voxel)]
             fit = scorer.fit(chosen.T_final)
             runner_up = max((scorer.fit(T) for T in rivals), default=0.0)
+            slid = max(scorer.fit(move @ chosen.T_final) for move in self.tolerance_moves)
             refinement = chosen.refinement
-            return gather_evidence(result.inliers, result.inlier_ratio, fit, runner_up,
-                                   0.0 if refinement is None else refinement.translation_change,
-                                   0.0 if refinement is None else refinement.rotation_change_deg,
-                                   chosen.predicted_overlap, result.covariance, voxel)
+            inliers = int(chosen.inlier_mask.sum())
+            evidence = gather_evidence(
+                inliers, inliers / len(chosen.corr) if len(chosen.corr) else 0.0, fit, runner_up,
+                0.0 if refinement is None else refinement.translation_change,
+                0.0 if refinement is None else refinement.rotation_change_deg, chosen.predicted_overlap,
+                np.eye(6) * COVARIANCE_CAP if refinement is None else refinement.covariance, voxel, slid)
+        chosen.evidence_cache = (len(answers), evidence)
+        return evidence
+
+    def _trusted(self, evidence: Evidence) -> bool:
+        """Whether the default gate accepts an answer with this evidence (never without a calibration or a gate)."""
+        return (self.calibration is not None and self.min_p_correct is not None
+                and self.calibration.p_correct(evidence) >= self.min_p_correct)
+
+    def _search_wanted(self, first: _Estimate, pyr_src: Pyramid, pyr_tgt: Pyramid, timer: StageTimer) -> bool:
+        """Whether the heading search runs: when the first estimate failed, or, with a calibration, when the
+        default gate would reject it; without one, when its confidence is below ``below_confidence``."""
+        if not self.heading_search.enabled or first.failure:
+            return self.heading_search.enabled
+        if self.calibration is not None and self.min_p_correct is not None:
+            return not self._trusted(self._evidence(first, [first.T_final], pyr_src, pyr_tgt, timer))
+        return self.heading_search.wanted(first.confidence)
 
     def register(self, source: np.ndarray, target: np.ndarray,
                  initial_guess: np.ndarray | None = None) -> RegistrationResult:
@@ -411,9 +483,10 @@ class FlatRegistrar:
 
         FLAT is global and ignores ``initial_guess`` unless the learned estimate fails and a refinement is
         configured: ICP then starts from the guess (and the result says so in ``warnings``). With the preset's
-        heading search (outdoor), a failed or doubtful estimate is retried with the source turned about z
-        (:mod:`flat_ros.registration.heading_search`; ``source_heading_deg`` reports the turn kept), within the
-        time budget (``time_budget_s``; ``result.heading_search`` says how far the search got).
+        search, a failed estimate or one the default gate rejects is weighed against further candidates (the
+        classical registration's answer, outdoors the source turned about z and a finer view;
+        :mod:`flat_ros.registration.heading_search`), within the time budget (``time_budget_s``;
+        ``result.heading_search`` says how far the search got and which answer it kept).
         """
         deadline = Deadline(self.time_budget_s)
         timer = StageTimer(self.torch_device)
@@ -430,7 +503,7 @@ class FlatRegistrar:
         warnings += source_warnings + target_warnings
         first, first_matches = self._estimate(src, tgt, pyr_src, pyr_tgt, initial_guess, timer)
         chosen, progress, answers = first, None, []
-        if self.heading_search.wanted(None if first.failure else first.confidence):
+        if self._search_wanted(first, pyr_src, pyr_tgt, timer):
             chosen, progress, answers = self._search_headings(first, first_matches, src, tgt, pyr_src, pyr_tgt,
                                                               timer, deadline)
         warnings += chosen.warnings
@@ -445,7 +518,7 @@ class FlatRegistrar:
                 source_heading_deg=chosen.heading_deg, input_scale=chosen.scale)
             if chosen.refinement is not None:
                 result.covariance = chosen.refinement.covariance
-            evidence = self._evidence(chosen, answers, result, pyr_src, pyr_tgt, timer)
+            evidence = self._evidence(chosen, answers or [chosen.T_final], pyr_src, pyr_tgt, timer)
             result.timings = dict(timer.seconds)
             result.evidence = evidence.as_dict()
             if self.calibration is not None:

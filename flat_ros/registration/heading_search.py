@@ -1,20 +1,24 @@
 """Heading search: when the learned estimate is doubtful, weigh other candidates - the source presented to the
-network turned about its z axis, both clouds presented at other scales, and further RANSAC hypotheses of each such
-view's matches - and keep the one whose registration fits the clouds best.
+network turned about its z axis, both clouds presented at other scales, further RANSAC hypotheses of each such
+view's matches and a classical global registration's answer - and keep the one whose registration fits the clouds
+best.
 
 Why: the outdoor network is trained as the paper trains on KITTI, with no rotation augmentation, so its KPConv
 features depend on the heading a scan is seen at. Pairs taken across a 90-degree turn, or a loop closed driving the
 other way, then get almost no right correspondences at the heading they come in, while the same pair with the source
 turned by the right multiple of 90 degrees registers. And on a straight street the best RANSAC consensus can be a
 slide along it while the truth is the next hypothesis: ``hypotheses`` estimates per heading, each from the matches
-the ones before it leave (:func:`flat_ros.registration.estimation.sequential_estimates`). The search costs nothing
-on confident pairs: it runs only when the first estimate failed or its confidence is below
-``heading_search.below_confidence`` (outdoor 0.03: on the selection set of 192 pairs the 3 wrong estimates read
-0.003-0.006 and 38 pairs fall below 0.03; wrong estimates of reversed pairs reach 0.028), tries each of
-``angles_deg`` and keeps the candidate that fits best, if its fit beats the first one's by ``min_fit_gain``. The
-outdoor presets try 90, 180 and 270 degrees (180 for loops closed driving the other way: the first 48 pairs of the
-KITTI-protocol test set with the source turned by 180 degrees register none without the search) and 3 hypotheses
-per heading; see the outdoor model card for what each part adds.
+the ones before it leave (:func:`flat_ros.registration.estimation.sequential_estimates`). The search costs nothing on
+trusted pairs: with a calibration (:mod:`flat_ros.registration.calibration`) it runs only when the first estimate
+failed or the default gate (``min_p_correct``) rejects it, and it ends at the first candidate that wins and is
+accepted; without one, when the confidence is below ``heading_search.below_confidence`` (0.03). It weighs, in
+this order, the further RANSAC hypotheses of the first matches, the answer of a classical global registration
+(``classical``: KISS-Matcher in the shipped presets, rotation invariant and about 0.3 s a real scan pair, so turned
+pairs and real scans the network has not learnt still get a candidate), then each of ``angles_deg`` at each scale,
+and keeps the candidate that fits best, if its fit beats the first one's by ``min_fit_gain``. The outdoor presets
+try 90, 180 and 270 degrees (180 for loops closed driving the other way: the first 48 pairs of the KITTI-protocol
+test set with the source turned by 180 degrees register none without the search) and 3 hypotheses per heading,
+within the preset's time budget; see the outdoor model card for what each part adds.
 
 Scales: at a corner a wrong 90-degree estimate can fit almost as well as the truth, and the network's matches
 change with the voxel grid it sees. ``scales`` runs every heading again on both clouds voxelised at the preset's
@@ -51,6 +55,8 @@ SECTION = "heading_search"
 BUDGET_KEY = "time_budget_s"
 #: Most RANSAC hypotheses per heading (each costs a RANSAC and an ICP).
 MAX_HYPOTHESES = 10
+#: Classical global registrations the search may weigh as one more candidate (None: none).
+CLASSICAL = (None, "kiss_matcher")
 #: Input scales allowed: beyond them the network would see a grid far from any it is trained on (the outdoor
 #: training's scale augmentation, the paper's, spans 0.8-1.2).
 MIN_SCALE, MAX_SCALE = 0.5, 2.0
@@ -73,6 +79,7 @@ class HeadingSearch:
     fit_radius: float = 1.0
     hypotheses: int = 1
     scales: tuple[float, ...] = ()
+    classical: str | None = None
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.below_confidence <= 1.0:
@@ -83,10 +90,13 @@ class HeadingSearch:
         if not all(math.isfinite(s) and MIN_SCALE <= s <= MAX_SCALE and s != 1.0 for s in self.scales):
             raise ValueError(f"{SECTION}.scales must be input scales in [{MIN_SCALE}, {MAX_SCALE}] other than 1, got "
                              f"{list(self.scales)}")
-        if self.below_confidence > 0.0 and not (self.angles_deg or self.scales):
+        if self.classical not in CLASSICAL:
+            raise ValueError(f"{SECTION}.classical must be one of {[c for c in CLASSICAL if c]} or null, got "
+                             f"{self.classical!r}")
+        if self.below_confidence > 0.0 and not (self.angles_deg or self.scales or self.classical):
             raise ValueError(f"{SECTION}.below_confidence is {self.below_confidence} but angles_deg and scales are "
-                             "empty: give the turns or scales to try (outdoor presets: angles_deg [90, 180, 270], "
-                             "scales [1.15]) or set below_confidence to 0")
+                             "empty and classical is null: give the turns or scales to try (outdoor presets: "
+                             "angles_deg [90, 180, 270], scales [1.15]) or set below_confidence to 0")
         if not 0.0 <= self.min_fit_gain < 1.0:
             raise ValueError(f"{SECTION}.min_fit_gain must be in [0, 1), got {self.min_fit_gain}")
         if not 1 <= self.hypotheses <= MAX_HYPOTHESES:
@@ -100,7 +110,7 @@ class HeadingSearch:
         section = cfg.get(SECTION) or {}
         if not isinstance(section, dict):
             raise ValueError(f"{SECTION} must be a mapping, got {type(section).__name__}")
-        known = {"below_confidence", "angles_deg", "min_fit_gain", "fit_radius", "hypotheses", "scales"}
+        known = {"below_confidence", "angles_deg", "min_fit_gain", "fit_radius", "hypotheses", "scales", "classical"}
         unknown = sorted(set(section) - known)
         if unknown:
             raise ValueError(f"{SECTION}: unknown keys {unknown} (known: {sorted(known)})")
@@ -115,7 +125,8 @@ class HeadingSearch:
                        scales=tuple(float(s) for s in scales),
                        min_fit_gain=float(section.get("min_fit_gain", 0.0)),
                        fit_radius=float(section.get("fit_radius", 1.0)),
-                       hypotheses=_integer(section.get("hypotheses", 1), "hypotheses"))
+                       hypotheses=_integer(section.get("hypotheses", 1), "hypotheses"),
+                       classical=section.get("classical"))
         except (TypeError, ValueError) as error:
             if str(error).startswith(SECTION):
                 raise
@@ -194,7 +205,8 @@ def checked_time_budget(value: Any) -> float | None:
 class Deadline:
     """The latency budget of one registration, started when the registration starts: the heading search adds no
     candidate (network pass, RANSAC hypothesis or refinement) once it is spent, so a pair takes at most the budget
-    plus the one stage that was running when it ran out."""
+    plus the one stage that was running when it ran out (a network view, or the classical answer, which is refined
+    and scored once paid for)."""
 
     budget_s: float | None
     start: float = field(default_factory=time.perf_counter)
@@ -211,14 +223,19 @@ class Deadline:
 @dataclass
 class SearchProgress:
     """How far the heading search got: the network views run of those planned, the candidates refined and scored,
-    those left unrefined because even their loosest fit could not win, and whether the time budget stopped it."""
+    those left unrefined because even their loosest fit could not win, whether the time budget stopped it and
+    whether it ended early because a winning candidate was trusted (accepted by the calibrated gate)."""
 
     views_total: int
     views_run: int = 0
     candidates_scored: int = 0
     candidates_pruned: int = 0
     stopped_by_budget: bool = False
+    stopped_when_trusted: bool = False
+    #: The answer kept: "first" (the first estimate), "network" (another hypothesis or view of the network's) or
+    #: the classical registration's name.
+    chosen: str = "first"
 
-    def as_dict(self) -> dict[str, int | bool]:
+    def as_dict(self) -> dict[str, int | bool | str]:
         """Plain values, for the result's JSON."""
         return asdict(self)

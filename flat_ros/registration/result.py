@@ -88,7 +88,8 @@ class RegistrationResult:
     were shown to the network at (1 unless the search kept a scaled view); the transform is always of the clouds
     as given. ``time_budget_s`` is the latency budget the registrar ran under (None: none) and ``heading_search``,
     when the search ran, how far it got (``views_run`` of ``views_total`` network views, candidates scored and
-    pruned, ``stopped_by_budget``; None when it did not run). ``p_correct`` is the calibrated probability that the
+    pruned, ``stopped_by_budget``, ``stopped_when_trusted``, and ``chosen``: ``first``, ``network`` or the classical
+    registration whose answer was kept; None when it did not run). ``p_correct`` is the calibrated probability that the
     answer meets the preset's success criterion (:mod:`flat_ros.registration.calibration`; 0 for a failure, None
     when the registrar has no calibration), ``evidence`` the features it was computed from, and ``accepted`` the
     verdict of the default gate: success and ``p_correct >= min_p_correct`` (success alone without a calibration).
@@ -113,7 +114,7 @@ class RegistrationResult:
     source_heading_deg: float = 0.0
     input_scale: float = 1.0
     time_budget_s: float | None = None
-    heading_search: dict[str, int | bool] | None = None
+    heading_search: dict[str, int | bool | str] | None = None
     p_correct: float | None = None
     accepted: bool = False
     min_p_correct: float | None = None

@@ -89,9 +89,10 @@ SPECS: tuple[ParamSpec, ...] = (
     _spec("max_correspondences", 0, "matching", "Cap on coarse correspondences (flat); 0: the preset's.",
           low=0, high=100_000),
     _spec("estimator", "", "estimation", "Transform estimator (flat); empty: the preset's.", choices=ESTIMATORS),
-    _spec("heading_search_below_confidence", -1.0, "estimation", "Below this confidence, weigh the source turned "
-          "about z, a finer view and further RANSAC hypotheses (flat; outdoor presets 0.03); 0: off, -1: the "
-          "preset's.",
+    _spec("heading_search_below_confidence", -1.0, "estimation", "Heading search switch (flat): when the default "
+          "gate rejects the first estimate (without a calibration: when its confidence is below this), weigh "
+          "further RANSAC hypotheses, the classical candidate, the source turned about z and a finer view "
+          "(shipped presets 0.03); 0: off, -1: the preset's.",
           low=-1.0, high=1.0),
     _spec("time_budget_s", -1.0, "estimation", "Seconds per pair after which the heading search adds no candidate "
           "and returns the best answer so far (flat); 0: the first estimate, -1: the preset's.",
