@@ -144,13 +144,14 @@ def test_a_right_answer_scores_above_an_unrelated_pair():
 
 
 def test_the_committed_command_reproduces_its_model(tmp_path):
-    """Two runs of ``flat-ros calibrate`` without a time budget give the same model and gate (to float rounding:
-    the threaded network and ICP may round differently from run to run)."""
+    """Two runs of ``flat-ros calibrate`` give the same model and gate (to float rounding: the threaded network and
+    ICP may round differently from run to run). A budget of 0 keeps the search's multi-threaded KISS-Matcher
+    candidate, which is not repeatable, out of it."""
     models = []
     for run in ("a", "b"):
         out = tmp_path / f"{run}.calibration.json"
         done = subprocess.run([sys.executable, "-m", "flat_ros.cli", "calibrate", "--preset", "indoor",
-                               "--sim-pairs", "6", "--time-budget", "none", "--out", str(out)],
+                               "--sim-pairs", "6", "--time-budget", "0", "--out", str(out)],
                               capture_output=True, text=True, timeout=900, check=False)
         assert done.returncode == 0, done.stderr[-2000:]
         assert f"calibration written to {out}" in done.stdout

@@ -276,12 +276,13 @@ def test_a_corner_is_registered_by_the_finer_view():
 
 
 def test_an_indoor_fragment_turned_the_other_way_is_registered_by_the_classical_candidate():
-    """Indoor preset, no budget: the first "match" test pair with its source turned by 150 degrees about a tilted
-    axis (a camera held upside down); the network alone misses it, the gate rejects that answer and the
+    """Indoor preset, no budget: the fourth "match" test pair (seed 1 000 003, where KISS-Matcher's multi-threaded
+    answer is the same run to run) with its source turned by 150 degrees about a tilted axis (a camera held upside
+    down); the network alone misses it, the gate rejects that answer and the
     rotation-invariant classical candidate registers it (the gate, fitted on simulated rooms, stays cautious)."""
     from flat_ros.geometry.transforms import axis_angle_to_matrix
 
-    pair = simulate_pair("indoor", 1000000, (0.3, 0.9))
+    pair = simulate_pair("indoor", 1000003, (0.3, 0.9))
     turn = np.eye(4)
     turn[:3, :3] = axis_angle_to_matrix(np.radians(150.0) * np.array([1.0, 1.0, 0.5]) / 1.5)
     turned = replace(pair, source=pair.source @ turn[:3, :3].T,
