@@ -37,20 +37,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Collect the fitting answers, fit, choose min_p_correct, write the file and print its summary."""
+    from flat_ros.config import load_config
     from flat_ros.registration.calibration import calibration_path, success_protocol
     from flat_ros.registration.calibration_fit import (SIM_SEED, collect, fit_rows, mined_sequence_pairs,
                                                        simulator_pairs)
     from flat_ros.registration.flat_registrar import FlatRegistrar
+    from flat_ros.registration.heading_search import HeadingSearch
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-
-    def build(overrides: dict | None = None) -> FlatRegistrar:
-        return FlatRegistrar(args.preset, weights=args.weights, device=args.device, time_budget_s=args.time_budget,
-                             overrides=overrides, use_calibration=False)
-
-    registrar = build()
-    if registrar.heading_search.enabled:   # in use the gate starts the search, so search every fitting pair
-        registrar = build({"heading_search": {"below_confidence": 1.0}})
+    # in use the gate starts the search, so every fitting pair is searched
+    searched = HeadingSearch.from_config(load_config(args.preset)).enabled
+    registrar = FlatRegistrar(args.preset, weights=args.weights, device=args.device, time_budget_s=args.time_budget,
+                              overrides={"heading_search": {"below_confidence": 1.0}} if searched else None,
+                              use_calibration=False)
     if registrar.weights_path is None:
         raise ValueError("calibrate needs trained weights: the preset names none and --weights is not given")
     protocol = success_protocol(registrar.cfg)

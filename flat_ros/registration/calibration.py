@@ -37,7 +37,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from flat_ros.evaluation.metrics import PROTOCOLS
-from flat_ros.geometry.transforms import rotation_error_deg
+from flat_ros.geometry.transforms import axis_angle_to_matrix, rotation_error_deg
 
 FEATURES = ("log_inliers", "inlier_ratio", "fit", "margin", "icp_translation", "icp_rotation", "overlap_gap",
             "log_covariance", "slide_margin")
@@ -46,7 +46,8 @@ MONOTONE = ("log_inliers", "inlier_ratio", "fit", "margin", "slide_margin")
 #: Two answers are the same (not a runner-up) when they differ by less than this rotation and this many voxels.
 DISTINCT_ROTATION_DEG = 5.0
 DISTINCT_TRANSLATION_VOXELS = 4.0
-FORMAT = "flat_ros.calibration/2"
+FORMAT_FAMILY = "flat_ros.calibration/"
+FORMAT = FORMAT_FAMILY + "2"
 SUFFIX = ".calibration.json"
 
 
@@ -118,9 +119,8 @@ def tolerance_moves(protocol: str) -> list[np.ndarray]:
             moves.append(move)
     if criterion.max_rre_deg is not None:
         for sign in (-1.0, 1.0):
-            angle = math.radians(sign * criterion.max_rre_deg)
             move = np.eye(4)
-            move[:2, :2] = [[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]]
+            move[:3, :3] = axis_angle_to_matrix(np.array([0.0, 0.0, math.radians(sign * criterion.max_rre_deg)]))
             moves.append(move)
     return moves
 
@@ -195,8 +195,8 @@ class CalibrationModel:
             document = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
             raise CalibrationError(f"calibration file {path} cannot be read: {error}") from None
-        if isinstance(document, dict) and str(document.get("format", "")).startswith(FORMAT.split("/")[0] + "/") \
-                and document.get("format") != FORMAT:
+        version = str(document.get("format", "")) if isinstance(document, dict) else ""
+        if version.startswith(FORMAT_FAMILY) and version != FORMAT:
             raise OutdatedCalibrationError(f"calibration file {path} is a {document['format']} document, not "
                                            f"{FORMAT}")
         if not isinstance(document, dict) or document.get("format") != FORMAT:

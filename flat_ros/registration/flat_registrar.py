@@ -116,7 +116,6 @@ class _Hypothesis:
     index: int
     scale: float
     proposer: str = "flat"   # who proposed the transform: the network's matches, or a classical registration
-    paid_for: bool = False   # computed at a cost beyond its RANSAC (the classical answer): refined even past the budget
 
 
 class FlatRegistrar:
@@ -331,7 +330,7 @@ class FlatRegistrar:
                 T, corr = proposal.T_target_source, proposal.correspondences
                 inliers, rmse = corr.consensus(T, float(cfg["ransac_distance"]))
                 matches = _Matches(corr, np.arange(len(corr)), None, first_matches.predicted_overlap)
-                yield _Hypothesis(matches, (T, inliers, rmse), 0.0, 0, 1.0, self.classical.name, paid_for=True)
+                yield _Hypothesis(matches, (T, inliers, rmse), 0.0, 0, 1.0, self.classical.name)
             else:
                 notes.append(f"heading search: the {self.classical.name} candidate failed: {proposal.reason}")
         pyramids = {1.0: (pyr_src, pyr_tgt)}
@@ -389,7 +388,8 @@ class FlatRegistrar:
         answers = [] if first.failure else [first.T_final]
         for hypothesis in self._hypotheses(first, first_matches, src, tgt, pyr_src, pyr_tgt, timer, notes, deadline,
                                            progress):
-            if deadline.spent() and not hypothesis.paid_for:
+            # the classical answer is paid for once computed: it is refined and scored even past the budget
+            if deadline.spent() and hypothesis.proposer == "flat":
                 progress.stopped_by_budget = True
                 break
             to_beat = max(best_fit, -1.0 if first_fit is None else first_fit + search.min_fit_gain)
