@@ -12,6 +12,7 @@ from flat_ros.config import config_value, load_config
 from flat_ros.matching.coarse import CoarseMatcher
 from flat_ros.matching.fine import FineMatcher
 from flat_ros.matching.patches import group_points, trim_patch_padding
+from flat_ros.matching import sinkhorn
 from flat_ros.matching.sinkhorn import LOG_ZERO, DustbinSinkhorn, log_optimal_transport
 from flat_ros.model.local_attention import LocalGeometricSelfAttention
 
@@ -97,6 +98,24 @@ def test_scaling_iterations_agree_with_the_log_domain_in_values_and_gradients():
     for fast, exact in zip(results["auto"], results["log"]):
         assert torch.allclose(fast.exp() if fast.ndim == 3 else fast, exact.exp() if exact.ndim == 3 else exact,
                               atol=1e-4)
+
+
+def test_an_empty_patch_keeps_the_scaling_iterations_and_matches_the_log_domain(monkeypatch):
+    # fine matching pairs patches, and a superpoint can own no fine point: that batch element has no valid row,
+    # so its dustbin column carries no mass; the fast iterations must still serve the whole batch
+    torch.manual_seed(11)
+    scores = torch.randn(3, 9, 8) * 4
+    rows = torch.ones(3, 9, dtype=torch.bool)
+    rows[1] = False
+    cols = torch.rand(3, 8) > 0.2
+    exact = log_optimal_transport(scores, torch.tensor(-1.0), 100, rows, cols, method="log")
+
+    def no_fallback(*args, **kwargs):
+        raise AssertionError("the scaling iterations fell back to the log domain")
+    monkeypatch.setattr(sinkhorn, "_log_potentials", no_fallback)
+    fast = log_optimal_transport(scores, torch.tensor(-1.0), 100, rows, cols)
+    assert torch.allclose(fast.exp(), exact.exp(), atol=1e-4)
+    assert fast.exp()[1, :-1, :].sum() == 0     # the empty patch matches nothing
 
 
 def test_large_score_ranges_fall_back_to_the_log_domain():

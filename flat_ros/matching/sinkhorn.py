@@ -121,27 +121,30 @@ def _scaling_potentials(couplings: torch.Tensor, valid: torch.Tensor, valid_rows
                         num_iterations: int) -> tuple[torch.Tensor, torch.Tensor] | None:
     """The same iterations in the scaling (exp) domain: one exp, then only products and sums.
 
-    Returns the log potentials, or None when a valid potential under- or overflowed (the caller then falls back
-    to the log domain). Padded rows and columns get potential 0 through guarded divisions, so no NaN reaches the
-    gradient.
+    Returns the log potentials, or None when a potential of a row or column with mass under- or overflowed (the
+    caller then falls back to the log domain). Padded rows and columns, and a dustbin without mass, get potential
+    0 through guarded divisions, so no NaN reaches the gradient.
     """
     offset = couplings.masked_fill(~valid, float("-inf")).amax(dim=(1, 2), keepdim=True)
     kernel = (couplings - offset).exp()
     mu, nu = log_mu.exp(), log_nu.exp()
+    # a dustbin whose marginal is 0 (the other side of that batch element has no valid entry: an empty patch) is
+    # treated like padding, as the log domain treats it, instead of failing the positivity check below
+    rows_with_mass, cols_with_mass = valid_rows & (mu > 0), valid_cols & (nu > 0)
     one = torch.ones((), dtype=kernel.dtype, device=kernel.device)
-    v = valid_cols.to(kernel.dtype)
+    v = cols_with_mass.to(kernel.dtype)
     # both sums as (1 x L) @ (L x L') batched products, the row sums through a contiguous transposed copy: on a
     # CPU that is about twice as fast as broadcasting products and sums (and forms no (B, N, M) temporary)
     kernel_t = kernel.transpose(1, 2).contiguous()
     for _ in range(num_iterations):
-        u = mu / torch.where(valid_rows, torch.bmm(v[:, None, :], kernel_t)[:, 0], one)
-        v = nu / torch.where(valid_cols, torch.bmm(u[:, None, :], kernel)[:, 0], one)
+        u = mu / torch.where(rows_with_mass, torch.bmm(v[:, None, :], kernel_t)[:, 0], one)
+        v = nu / torch.where(cols_with_mass, torch.bmm(u[:, None, :], kernel)[:, 0], one)
     tiny = torch.finfo(kernel.dtype).tiny
     if not (bool(torch.isfinite(u).all()) and bool(torch.isfinite(v).all())
-            and bool((u[valid_rows] > tiny).all()) and bool((v[valid_cols] > tiny).all())):
+            and bool((u[rows_with_mass] > tiny).all()) and bool((v[cols_with_mass] > tiny).all())):
         return None
-    log_u = torch.where(valid_rows, u.clamp(min=tiny).log(), torch.full_like(u, LOG_ZERO)) - offset[:, :, 0]
-    log_v = torch.where(valid_cols, v.clamp(min=tiny).log(), torch.full_like(v, LOG_ZERO))
+    log_u = torch.where(rows_with_mass, u.clamp(min=tiny).log(), torch.full_like(u, LOG_ZERO)) - offset[:, :, 0]
+    log_v = torch.where(cols_with_mass, v.clamp(min=tiny).log(), torch.full_like(v, LOG_ZERO))
     return log_u, log_v
 
 
