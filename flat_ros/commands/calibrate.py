@@ -14,7 +14,9 @@ from flat_ros.cli_options import add_time_budget_argument
 NAME = "calibrate"
 HELP = ("fit p_correct (the calibrated probability that an answer is right) for a preset's weights on simulator "
         "pairs (and, outdoors, pairs mined from the train ranges of posed sequences) and store it next to them")
-DEFAULT_SIM_PAIRS = {"indoor": 72, "outdoor": 36}
+#: Indoor pairs are all simulated: 200 pairs give about 400 answers, enough for the gate's rule (at most 1 wrong
+#: answer in 200 accepted) to mean more than "none" and to rest on more than the single best-scored wrong answer.
+DEFAULT_SIM_PAIRS = {"indoor": 200, "outdoor": 36}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -24,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None,
                         help="calibration file to write (default: <weights>.calibration.json next to the weights)")
     parser.add_argument("--sim-pairs", type=int, default=None,
-                        help="simulator pairs from seed 700000 on (default: indoor 72, outdoor 36)")
+                        help="simulator pairs from seed 700000 on (default: indoor 200, outdoor 36)")
     parser.add_argument("--sequences", default=None,
                         help="directory of posed sequences (<name>/meta.json with roles.train, poses.txt, scans/): "
                              "pairs are mined from their train ranges only")
