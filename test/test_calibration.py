@@ -17,7 +17,7 @@ from flat_ros.registration.calibration import (FEATURES, MONOTONE, CalibrationEr
                                                calibration_path, choose_min_p_correct, expected_calibration_error,
                                                file_sha256, fit_logistic, load_for_weights, reliability_bins,
                                                save_reliability_diagram)
-from flat_ros.registration.calibration_fit import LabelledPair, collect, fit_rows, simulator_pairs
+from flat_ros.registration.calibration_fit import collect, simulator_pairs
 from flat_ros.registration.flat_registrar import FlatRegistrar
 
 pytestmark = pytest.mark.usefixtures("single_torch_thread")
@@ -143,32 +143,15 @@ def test_a_right_answer_scores_above_an_unrelated_pair():
     assert set(right.evidence) == set(FEATURES) and "calibration" in right.timings
 
 
-def test_an_answer_fitting_better_than_its_label_is_ambiguous_and_left_out_of_the_fit():
-    """A pair labelled with a pose that fits worse than the answer (a stand-in for a right-angled room, where a
-    turned answer fits as well as the truth) gives a wrong, ambiguous row; labelled with its true pose the same
-    answer is right. The ambiguous row takes no part in the fit or the gate."""
-    registrar = FlatRegistrar("indoor", time_budget_s=0.0, use_calibration=False)
+def test_a_searched_answer_that_repeats_the_first_is_counted_once():
+    """With the search forced on but no time for it, the searched pass keeps the first estimate: one row, so that
+    its error is not counted twice in the gate's rule."""
+    registrar = FlatRegistrar("indoor", time_budget_s=0.0, overrides={"heading_search": {"below_confidence": 1.0}},
+                              use_calibration=False)
     pair = list(simulator_pairs("indoor", 1))[0]
-    quarter_turn = np.array([[0.0, -1, 0, 0], [1, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
-    mislabelled = np.asarray(pair.T_target_source) @ quarter_turn
-    rows = collect(registrar, [pair, LabelledPair("mislabelled", "simulator", pair.source, pair.target,
-                                                  mislabelled)], "3dmatch", progress=lambda _: None)
-    truthful, wrong = rows[0], rows[-1]
-    assert truthful["right"] and not truthful["ambiguous"]
-    assert not wrong["right"] and wrong["ambiguous"]
-    rng = np.random.default_rng(3)
-    plain = [{"name": f"p{k}", "origin": "simulator", "answer": "first", "right": bool(k % 2),
-              "ambiguous": False, "success": True, "seconds": 0.1,
-              "evidence": {name: float(rng.normal() + (2.0 if k % 2 else 0.0)) for name in FEATURES}}
-             for k in range(60)]
-    best = max((row for row in plain if row["right"]), key=lambda row: row["evidence"]["fit"])
-    impostor = dict(best, name="impostor", right=False, ambiguous=True)
-    with_impostor = fit_rows(plain + [impostor], registrar, "3dmatch", "test")
-    without = fit_rows(plain, registrar, "3dmatch", "test")
-    assert with_impostor.coef == without.coef and with_impostor.min_p_correct == without.min_p_correct
-    assert with_impostor.data["ambiguous"] == 1 and with_impostor.data["fitted"] == 60
-    assert fit_rows(plain + [dict(impostor, ambiguous=False)], registrar, "3dmatch", "test").min_p_correct > \
-        without.min_p_correct
+    assert registrar.register(pair.source, pair.target).heading_search["chosen"] == "first"
+    rows = collect(registrar, [pair], "3dmatch", progress=lambda _: None)
+    assert [row["answer"] for row in rows] == ["first"] and rows[0]["right"]
 
 
 def test_the_committed_command_reproduces_its_model(tmp_path):

@@ -14,14 +14,6 @@ The fitting pairs, all deterministic:
 * outdoor only, with ``--sequences``: pairs mined (:func:`flat_ros.data.mining.mine_pairs`, ICP-verified pseudo
   ground truth) from the ``train`` scan range of every sequence whose ``meta.json`` names one (unverified scans
   left out); validation scans and validation pairs are never read.
-
-A wrong answer to a simulator pair that lays the source onto the target at least as well as the ground truth does
-(the fit of the evidence) is *ambiguous*: no evidence drawn from the two clouds can tell it from the truth, and it
-comes from the simulator's exact symmetries (right-angled rooms, which a turn by 90 degrees maps onto themselves;
-straight, uniform streets), which real scenes lack. Ambiguous answers are counted and left out of the fit and of
-the choice of the gate: kept, the best-fitting of them sets the gate, which then turns away most right answers on
-real scans. Answers to real (mined) pairs are all kept: there a wrong answer that fits as well as the truth, a
-slide along a real street, is what the gate must learn to turn away.
 """
 from __future__ import annotations
 
@@ -42,7 +34,7 @@ from flat_ros.geometry.transforms import apply_transform, random_rotation
 from flat_ros.registration.calibration import (FEATURES, CalibrationModel, choose_min_p_correct,
                                                expected_calibration_error, file_sha256, fit_logistic)
 from flat_ros.registration.flat_registrar import FlatRegistrar
-from flat_ros.registration.heading_search import FitScorer, yaw_rotation
+from flat_ros.registration.heading_search import yaw_rotation
 
 LOG = logging.getLogger(__name__)
 SIM_SEED = 700_000
@@ -138,8 +130,7 @@ def collect(registrar: FlatRegistrar, pairs: Iterator[LabelledPair] | list[Label
     """Register every pair twice: its first estimate alone (what the preset returns when the gate trusts it) and
     with the heading search (what it returns otherwise; the second row is left out when the search did not run or
     kept the first estimate: the same answer counted twice would count its error twice in the gate's rule). One
-    row per answer: name, origin, answer ("first" or "searched"), right, ambiguous (a simulator pair's wrong
-    answer fitting at least as well as the truth: see the module notes), success, seconds and the evidence (None
+    row per answer: name, origin, answer ("first" or "searched"), right, success, seconds and the evidence (None
     for a failure: its p_correct is 0 by definition, it takes no part in the fit). ``registrar`` must be built
     with ``use_calibration=False``: the answers must not depend on the calibration being fitted."""
     if registrar.calibration is not None:
@@ -148,7 +139,6 @@ def collect(registrar: FlatRegistrar, pairs: Iterator[LabelledPair] | list[Label
     rows = []
     try:
         for pair in pairs:
-            truth_fit = _truth_fit(registrar, pair)
             for answer in ("first", "searched"):
                 registrar.time_budget_s = 0.0 if answer == "first" else budget
                 start = time.perf_counter()
@@ -159,39 +149,19 @@ def collect(registrar: FlatRegistrar, pairs: Iterator[LabelledPair] | list[Label
                     continue
                 right = is_right(protocol, result.T_target_source, pair.T_target_source, pair.source,
                                  result.success)
-                ambiguous = (not right and result.evidence is not None and truth_fit is not None
-                             and result.evidence["fit"] >= truth_fit)
                 rows.append({"name": pair.name, "origin": pair.origin, "answer": answer, "right": right,
-                             "ambiguous": ambiguous, "success": result.success, "seconds": seconds,
-                             "evidence": result.evidence})
-                verdict = "right" if right else "wrong, ambiguous" if ambiguous else "wrong"
-                progress(f"{pair.name} ({answer}): {verdict} ({seconds:.1f} s)")
+                             "success": result.success, "seconds": seconds, "evidence": result.evidence})
+                progress(f"{pair.name} ({answer}): {'right' if right else 'wrong'} ({seconds:.1f} s)")
     finally:
         registrar.time_budget_s = budget
     return rows
 
 
-def _truth_fit(registrar: FlatRegistrar, pair: LabelledPair) -> float | None:
-    """The evidence's fit of the ground truth of a simulator pair (the clouds prepared as the registrar prepares
-    them, the same radius); None for a real (mined) or unrelated pair, or clouds the registrar refuses."""
-    if pair.T_target_source is None or not pair.origin.startswith("simulator"):
-        return None
-    try:
-        (_, source), (_, target) = (registrar.cloud_pyramid(cloud, name, []) for cloud, name in
-                                    ((pair.source, "source"), (pair.target, "target")))
-    except ValueError:
-        return None
-    voxel = float(registrar.cfg["preprocessing"]["voxel_size"])
-    return FitScorer(source.points[0].cpu().numpy(), target.points[0].cpu().numpy(), 0.5 * voxel).fit(
-        pair.T_target_source)
-
-
 def fit_rows(rows: list[dict], registrar: FlatRegistrar, protocol: str, description: str,
              extra_counts: dict | None = None, l2: float = 1.0) -> CalibrationModel:
-    """The calibration model fitted on the successful rows that are not ambiguous, with ``min_p_correct`` chosen on
-    them and the counts (pairs, answers, successes, ambiguous, fitted, right; per origin: answers and right) in
-    ``data``."""
-    usable = [row for row in rows if row["evidence"] is not None and not row.get("ambiguous", False)]
+    """The calibration model fitted on the successful rows, with ``min_p_correct`` chosen on them and the counts
+    (pairs, answers, successes, right; per origin: answers and right) in ``data``."""
+    usable = [row for row in rows if row["evidence"] is not None]
     X = np.array([[row["evidence"][name] for name in FEATURES] for row in usable], dtype=np.float64)
     y = np.array([row["right"] for row in usable], dtype=bool)
     mean, scale, coef, intercept = fit_logistic(X, y, l2)
@@ -207,8 +177,7 @@ def fit_rows(rows: list[dict], registrar: FlatRegistrar, protocol: str, descript
     model.data = {
         "description": description,
         "pairs": len({row["name"] for row in rows}), "answers": len(rows),
-        "successes": sum(row["evidence"] is not None for row in rows),
-        "ambiguous": sum(bool(row.get("ambiguous", False)) for row in rows), "fitted": len(usable),
+        "successes": len(usable),
         "right": int(y.sum()),
         "per_origin": {origin: {"answers": sum(r["origin"] == origin for r in rows),
                                 "right": sum(r["right"] for r in rows if r["origin"] == origin)} for origin in origins},
