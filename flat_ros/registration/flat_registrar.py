@@ -24,7 +24,7 @@ from flat_ros.registration.factory import build_registrar
 from flat_ros.registration.heading_search import (Deadline, FitScorer, HeadingSearch, SearchProgress,
                                                   checked_time_budget, rotated_pyramid, time_budget_from_config,
                                                   yaw_rotation)
-from flat_ros.registration.refine import refine, verification_settings
+from flat_ros.registration.refine import refine, refinement_max_points, verification_settings
 from flat_ros.registration.result import COVARIANCE_CAP, Correspondences, RefinementInfo, RegistrationResult
 from flat_ros.registration.validation import InvalidCloudError, clean_cloud, degeneracy
 from flat_ros.utils.concurrency import PairRunner, intra_op_threads, usable_cores
@@ -363,12 +363,12 @@ class FlatRegistrar:
     def _capped(self, cloud: np.ndarray) -> np.ndarray:
         """``cloud`` as the classical candidate sees it: at most ``refinement.max_points`` points (a seeded
         subset; all of them without that key)."""
-        cap = self.cfg["refinement"].get("max_points")
-        return cap_points(cloud, int(cap), seed=self.seed) if cap and len(cloud) > int(cap) else cloud
+        cap = refinement_max_points(self.cfg["refinement"])
+        return cap_points(cloud, cap, seed=self.seed) if cap is not None and len(cloud) > cap else cloud
 
     def _search_headings(self, first: _Estimate, first_matches: _Matches, src: np.ndarray, tgt: np.ndarray,
-                         pyr_src: Pyramid, pyr_tgt: Pyramid, timer: StageTimer, deadline: Deadline
-                         ) -> tuple[_Estimate, SearchProgress, list[np.ndarray]]:
+                         pyr_src: Pyramid, pyr_tgt: Pyramid, scorer: FitScorer, timer: StageTimer,
+                         deadline: Deadline) -> tuple[_Estimate, SearchProgress, list[np.ndarray]]:
         """The first estimate, or the candidate that fits the clouds best when it beats the first by the preset's
         ``min_fit_gain`` (any that succeeds when the first failed), and how far the search got; see
         :mod:`heading_search`. A hypothesis is refined only if it could win: its fit at ICP's correspondence
@@ -379,8 +379,7 @@ class FlatRegistrar:
         search = self.heading_search
         progress = SearchProgress(views_total=1 + len(search.views()), views_run=1)
         with timer.stage("heading_search"):
-            scorer = FitScorer(pyr_src.points[0].cpu().numpy(), pyr_tgt.points[0].cpu().numpy(), search.fit_radius)
-            first_fit = None if first.failure else scorer.fit(first.T_final)
+            first_fit = None if first.failure else scorer.fit(first.T_final, search.fit_radius)
         reach = (float(self.cfg["refinement"]["max_correspondence_distance"]) if self.refine_method != "none"
                  else search.fit_radius)
         best, best_fit = None, -1.0
@@ -405,11 +404,11 @@ class FlatRegistrar:
             progress.candidates_scored += 1
             answers.append(candidate.T_final)
             with timer.stage("heading_search"):
-                fit = scorer.fit(candidate.T_final)
+                fit = scorer.fit(candidate.T_final, search.fit_radius)
             if fit > best_fit:
                 best, best_fit = candidate, fit
                 wins = first_fit is None or fit > first_fit + search.min_fit_gain
-                if wins and self._trusted(self._evidence(candidate, answers, pyr_src, pyr_tgt, timer)):
+                if wins and self._trusted(self._evidence(candidate, answers, scorer, timer)):
                     progress.stopped_when_trusted = True
                     break
         if progress.stopped_by_budget:
@@ -434,17 +433,17 @@ class FlatRegistrar:
         best.warnings += notes
         return best, progress, answers
 
-    def _evidence(self, chosen: _Estimate, answers: list[np.ndarray], pyr_src: Pyramid, pyr_tgt: Pyramid,
+    def _evidence(self, chosen: _Estimate, answers: list[np.ndarray], scorer: FitScorer,
                   timer: StageTimer) -> Evidence:
         """The calibration's evidence for an answer (:mod:`flat_ros.registration.calibration`): its fit at half the
         input voxel, the runner-up's among the other answers weighed and the next RANSAC hypothesis of its matches
-        (one more RANSAC, no refinement), and the best fit of the answer moved by the success tolerance. Computed
-        once per answer and number of answers weighed."""
+        (one more RANSAC, no refinement), and the best fit of the answer moved by the success tolerance, all by the
+        pair's ``scorer`` (its radius: half the input voxel). Computed once per answer and number of answers
+        weighed."""
         if chosen.evidence_cache is not None and chosen.evidence_cache[0] == len(answers):
             return chosen.evidence_cache[1]
         voxel = float(self.cfg["preprocessing"]["voxel_size"])
         with timer.stage("calibration"):
-            scorer = FitScorer(pyr_src.points[0].cpu().numpy(), pyr_tgt.points[0].cpu().numpy(), 0.5 * voxel)
             rivals = [T for T in answers if distinct(T, chosen.T_final, voxel)]
             if chosen.inlier_mask.any():
                 rivals += [estimate[0] for estimate in sequential_estimates(
@@ -468,13 +467,13 @@ class FlatRegistrar:
         return (self.calibration is not None and self.min_p_correct is not None
                 and self.calibration.p_correct(evidence) >= self.min_p_correct)
 
-    def _search_wanted(self, first: _Estimate, pyr_src: Pyramid, pyr_tgt: Pyramid, timer: StageTimer) -> bool:
+    def _search_wanted(self, first: _Estimate, scorer: FitScorer, timer: StageTimer) -> bool:
         """Whether the heading search runs: when the first estimate failed, or, with a calibration, when the
         default gate would reject it; without one, when its confidence is below ``below_confidence``."""
         if not self.heading_search.enabled or first.failure:
             return self.heading_search.enabled
         if self.calibration is not None and self.min_p_correct is not None:
-            return not self._trusted(self._evidence(first, [first.T_final], pyr_src, pyr_tgt, timer))
+            return not self._trusted(self._evidence(first, [first.T_final], scorer, timer))
         return self.heading_search.wanted(first.confidence)
 
     def register(self, source: np.ndarray, target: np.ndarray,
@@ -503,9 +502,12 @@ class FlatRegistrar:
         warnings += source_warnings + target_warnings
         first, first_matches = self._estimate(src, tgt, pyr_src, pyr_tgt, initial_guess, timer)
         chosen, progress, answers = first, None, []
-        if self._search_wanted(first, pyr_src, pyr_tgt, timer):
+        with timer.stage("calibration"):   # the fits of the search and the evidence share the target's KD-tree
+            scorer = FitScorer(pyr_src.points[0].cpu().numpy(), pyr_tgt.points[0].cpu().numpy(),
+                               0.5 * float(self.cfg["preprocessing"]["voxel_size"]))
+        if self._search_wanted(first, scorer, timer):
             chosen, progress, answers = self._search_headings(first, first_matches, src, tgt, pyr_src, pyr_tgt,
-                                                              timer, deadline)
+                                                              scorer, timer, deadline)
         warnings += chosen.warnings
         if chosen.failure:
             result = self._failure(chosen.failure, timer, warnings, len(src), len(tgt))
@@ -518,7 +520,7 @@ class FlatRegistrar:
                 source_heading_deg=chosen.heading_deg, input_scale=chosen.scale)
             if chosen.refinement is not None:
                 result.covariance = chosen.refinement.covariance
-            evidence = self._evidence(chosen, answers or [chosen.T_final], pyr_src, pyr_tgt, timer)
+            evidence = self._evidence(chosen, answers or [chosen.T_final], scorer, timer)
             result.timings = dict(timer.seconds)
             result.evidence = evidence.as_dict()
             if self.calibration is not None:

@@ -187,7 +187,7 @@ def _support(source: np.ndarray, target: np.ndarray, T: np.ndarray, radius: floa
     return int(np.count_nonzero(np.linalg.norm(apply_transform(T, source) - target, axis=1) < radius))
 
 
-def _max_points(cfg: dict[str, Any]) -> int | None:
+def refinement_max_points(cfg: dict[str, Any]) -> int | None:
     """The optional ``refinement.max_points`` (points per cloud after ICP's voxels; absent or null: no cap)."""
     value = cfg.get("max_points")
     if value is None:
@@ -221,7 +221,7 @@ def refine(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, method: s
     if not voxel_size > 0 or not max_distance > 0:
         raise ValueError(f"refinement needs voxel_size > 0 and max_correspondence_distance > 0, got "
                          f"{voxel_size} and {max_distance}")
-    max_points = _max_points(cfg)
+    max_points = refinement_max_points(cfg)
     source_down = _downsample(clean_cloud(source, "source", MIN_POINTS), voxel_size, False, max_points)
     target_down = _downsample(clean_cloud(target, "target", MIN_POINTS), voxel_size, True, max_points)
     for name, cloud in (("source", source_down), ("target", target_down)):
