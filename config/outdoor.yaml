@@ -94,6 +94,7 @@ heading_search:                    # answers the gate rejects: further hypothese
   hypotheses: 3                    # RANSAC hypotheses per heading (sequential: each on the matches the others leave)
   scales: [1.15]                   # input scales tried besides 1, every heading at each (trained with scales 0.8-1.2)
   classical: kiss_matcher          # also weigh this classical global registration's answer, refined (null: none)
+  steep_surfaces: true             # fits and the classical candidate count walls, poles, facades, not the ground's rings
 baselines:                         # classical methods of --method and --baselines (flat-ros benchmark)
   fpfh_ransac:
     voxel_size: 0.5

@@ -92,6 +92,7 @@ heading_search:                    # a doubtful estimate is retried with the sou
   fit_radius: 0.3                  # fit: share of source points this close to the target (m; 1.0 prefers flipped streets)
   hypotheses: 3                    # RANSAC hypotheses per heading (sequential: each on the matches the others leave)
   scales: [1.15]                   # input scales tried besides 1, every heading at each (trained with scales 0.8-1.2)
+  steep_surfaces: true             # fits and the classical candidate count walls, poles, facades, not the ground's rings
 baselines:                         # classical methods of --method and --baselines (flat-ros benchmark)
   fpfh_ransac:
     voxel_size: 0.5

@@ -172,6 +172,25 @@ def test_the_classical_candidate_registers_a_turn_without_the_network_views(turn
     assert any(w.startswith("heading search: the kiss_matcher estimate, refined,") for w in result.warnings)
 
 
+def test_the_classical_candidate_is_weighed_before_the_network_s_own(turned_street, monkeypatch):
+    """The search's candidates come classical answer first (a first estimate that spends most of the budget must
+    not leave the cheapest candidate out), then further hypotheses of the first matches and the turned views."""
+    registrar = FlatRegistrar("outdoor", **EXHAUSTIVE)
+    weighed: list[tuple[str, float, int]] = []
+    hypotheses = registrar._hypotheses
+
+    def recording(*args, **kwargs):
+        for hypothesis in hypotheses(*args, **kwargs):
+            weighed.append((hypothesis.proposer, hypothesis.heading_deg, hypothesis.index))
+            yield hypothesis
+
+    monkeypatch.setattr(registrar, "_hypotheses", recording)
+    registrar.register(turned_street.source, turned_street.target)
+    assert weighed[0] == ("kiss_matcher", 0.0, 0), weighed
+    assert weighed[1:3] == [("flat", 0.0, 1), ("flat", 0.0, 2)], weighed
+    assert any(heading != 0.0 for _, heading, _ in weighed[3:]), weighed
+
+
 def test_with_a_calibration_the_search_ends_at_the_first_trusted_winner(turned_street):
     """Calibrated, no budget, a gate of 0.3: the first estimate is rejected, a candidate of the first view (a further
     hypothesis or the classical answer) wins and the gate accepts it, so the search stops there, before any turned

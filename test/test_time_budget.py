@@ -105,9 +105,10 @@ def test_register_json_reports_the_budget_p_correct_and_the_verdict(doubtful_pai
 
 def test_the_classical_candidate_sees_capped_clouds():
     """KISS-Matcher gets at most refinement.max_points of a huge cloud (the same seeded subset every call)."""
-    registrar = FlatRegistrar("outdoor", use_calibration=False)
+    registrar = FlatRegistrar("outdoor", use_calibration=False,
+                              overrides={"heading_search": {"steep_surfaces": False}})
     huge = np.random.default_rng(4).uniform(0.0, 100.0, (120_000, 3))
-    capped = registrar._capped(huge)
+    capped = registrar._classical_view(huge)
     assert len(capped) == registrar.cfg["refinement"]["max_points"] == 50_000
-    np.testing.assert_array_equal(capped, registrar._capped(huge))
-    assert registrar._capped(huge[:1000]) is not None and len(registrar._capped(huge[:1000])) == 1000
+    np.testing.assert_array_equal(capped, registrar._classical_view(huge))
+    assert len(registrar._classical_view(huge[:1000])) == 1000

@@ -152,6 +152,8 @@ class CalibrationModel:
     weights_sha256: str
     data: dict[str, Any] = field(default_factory=dict)
     features: tuple[str, ...] = FEATURES
+    #: Whether the fits of the evidence counted steep-surface points only (``heading_search.steep_surfaces``).
+    steep_surfaces: bool = False
 
     def __post_init__(self) -> None:
         if tuple(self.features) != FEATURES:
@@ -165,6 +167,8 @@ class CalibrationModel:
             raise CalibrationError(f"calibration min_p_correct must lie in [0, 1], got {self.min_p_correct}")
         if not (self.fit_radius > 0 and self.voxel_size > 0):
             raise CalibrationError("calibration fit_radius and voxel_size must be > 0")
+        if not isinstance(self.steep_surfaces, bool):
+            raise CalibrationError(f"calibration steep_surfaces must be true or false, got {self.steep_surfaces!r}")
 
     def probabilities(self, X: np.ndarray) -> np.ndarray:
         """p_correct of each row of an (n, len(FEATURES)) feature matrix."""

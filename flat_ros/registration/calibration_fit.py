@@ -169,7 +169,8 @@ def fit_rows(rows: list[dict], registrar: FlatRegistrar, protocol: str, descript
     model = CalibrationModel(preset=str(registrar.cfg["preset"]), protocol=protocol, fit_radius=0.5 * voxel,
                              voxel_size=voxel, mean=mean.tolist(), scale=scale.tolist(), coef=coef.tolist(),
                              intercept=intercept, min_p_correct=0.0,
-                             weights_sha256=file_sha256(registrar.weights_path) if registrar.weights_path else "")
+                             weights_sha256=file_sha256(registrar.weights_path) if registrar.weights_path else "",
+                             steep_surfaces=registrar.heading_search.steep_surfaces)
     p = model.probabilities(X) if len(X) else np.zeros(0)
     model.min_p_correct = choose_min_p_correct(p, y)
     accepted = p >= model.min_p_correct

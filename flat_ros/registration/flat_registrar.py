@@ -15,6 +15,7 @@ import torch
 from flat_ros.config import config_value, load_config, resolve_weights
 from flat_ros.geometry.preprocess import cap_points, preprocess_cloud
 from flat_ros.geometry.pyramid import Pyramid, build_pyramid
+from flat_ros.geometry.surfaces import NORMAL_RADIUS_VOXELS, steep_surface_points
 from flat_ros.model.checkpoint import load_weights
 from flat_ros.model.flat import FLAT
 from flat_ros.registration.calibration import (Evidence, checked_min_p_correct, distinct, gather_evidence,
@@ -168,6 +169,12 @@ class FlatRegistrar:
         self.model.to(self.torch_device).eval()
         self.tolerance_moves = tolerance_moves(success_protocol(self.cfg))
         self.calibration, self.calibration_warning = load_for_weights(path) if use_calibration else (None, "")
+        if self.calibration is not None and self.calibration.steep_surfaces != self.heading_search.steep_surfaces:
+            counted = {True: "steep-surface points", False: "all points"}
+            self.calibration_warning = "; ".join(filter(None, [self.calibration_warning, (
+                f"the calibration's fits counted {counted[self.calibration.steep_surfaces]}, this preset's count "
+                f"{counted[self.heading_search.steep_surfaces]} (heading_search.steep_surfaces): p_correct may be "
+                "off; refit with flat-ros calibrate")]))
         if self.calibration_warning:
             LOG.warning("flat_ros: %s", self.calibration_warning)
         preset_gate = checked_min_p_correct(self.cfg.get("min_p_correct"))
@@ -300,8 +307,9 @@ class FlatRegistrar:
     def _hypotheses(self, first: _Estimate, first_matches: _Matches, src: np.ndarray, tgt: np.ndarray,
                     pyr_src: Pyramid, pyr_tgt: Pyramid, timer: StageTimer, notes: list[str], deadline: Deadline,
                     progress: SearchProgress) -> Iterator[_Hypothesis]:
-        """What the heading search weighs against the first estimate, lazily: the further RANSAC hypotheses of its
-        matches, the classical registration's answer (with its own matches as the correspondences), then up to
+        """What the heading search weighs against the first estimate, lazily: the classical registration's answer
+        (with its own matches as the correspondences; first, as the cheapest candidate that does not depend on
+        the network), the further RANSAC hypotheses of the first estimate's matches, then up to
         ``hypotheses`` of each other view's (turned source, scaled clouds); no further network
         pass or RANSAC once ``deadline`` has passed (``progress`` says so). The target's encoding at each scale is
         computed once and shared by every turn of the source. None starts from the initial guess: the first
@@ -309,21 +317,13 @@ class FlatRegistrar:
         superpoints) is skipped, and ``notes`` says so."""
         count = self.heading_search.hypotheses
         cfg = self.cfg["estimation"]
-        if not first.failure and first.inlier_mask.any() and count > 1:
-            if deadline.spent():
-                progress.stopped_by_budget = True
-                return
-            with timer.stage("estimation"):
-                further = sequential_estimates(first.corr, first.patch, cfg, count - 1, [first.T_learned], self.seed)
-            for k, estimate in enumerate(further, start=1):
-                yield _Hypothesis(first_matches, estimate, 0.0, k, 1.0)
         if self.classical is not None:
             if deadline.spent():
                 progress.stopped_by_budget = True
                 return
             with timer.stage("classical"):
                 try:   # on clouds capped as the refinement's, so that a huge input cannot make it run for minutes
-                    proposal = self.classical.register(*(self._capped(cloud) for cloud in (src, tgt)))
+                    proposal = self.classical.register(*(self._classical_view(cloud) for cloud in (src, tgt)))
                 except (RuntimeError, ValueError) as error:   # its failure must not cost the network's answers
                     proposal = RegistrationResult.failed(f"{self.classical.name} raised {error}", self.classical.name)
             if proposal.success:   # its own matches support it, counted at the network's RANSAC distance
@@ -333,6 +333,14 @@ class FlatRegistrar:
                 yield _Hypothesis(matches, (T, inliers, rmse), 0.0, 0, 1.0, self.classical.name)
             else:
                 notes.append(f"heading search: the {self.classical.name} candidate failed: {proposal.reason}")
+        if not first.failure and first.inlier_mask.any() and count > 1:
+            if deadline.spent():
+                progress.stopped_by_budget = True
+                return
+            with timer.stage("estimation"):
+                further = sequential_estimates(first.corr, first.patch, cfg, count - 1, [first.T_learned], self.seed)
+            for k, estimate in enumerate(further, start=1):
+                yield _Hypothesis(first_matches, estimate, 0.0, k, 1.0)
         pyramids = {1.0: (pyr_src, pyr_tgt)}
         encodings = {1.0: first_matches.target_encoding}
         for scale, angle in self.heading_search.views():
@@ -360,11 +368,19 @@ class FlatRegistrar:
             for k, estimate in enumerate(estimates):
                 yield _Hypothesis(matches, estimate, angle, k, scale)
 
-    def _capped(self, cloud: np.ndarray) -> np.ndarray:
+    def _classical_view(self, cloud: np.ndarray) -> np.ndarray:
         """``cloud`` as the classical candidate sees it: at most ``refinement.max_points`` points (a seeded
-        subset; all of them without that key)."""
+        subset; all of them without that key), and with ``steep_surfaces`` only those on steep surfaces."""
         cap = refinement_max_points(self.cfg["refinement"])
-        return cap_points(cloud, cap, seed=self.seed) if cap is not None and len(cloud) > cap else cloud
+        capped = cap_points(cloud, cap, seed=self.seed) if cap is not None and len(cloud) > cap else cloud
+        return self._fit_points(capped)
+
+    def _fit_points(self, cloud: np.ndarray) -> np.ndarray:
+        """The points of ``cloud`` a fit counts: with ``heading_search.steep_surfaces`` those on steep surfaces
+        (:mod:`flat_ros.geometry.surfaces`: the ground rings of a LiDAR fit a zero motion), else all."""
+        if not self.heading_search.steep_surfaces:
+            return cloud
+        return steep_surface_points(cloud, NORMAL_RADIUS_VOXELS * float(self.cfg["preprocessing"]["voxel_size"]))
 
     def _search_headings(self, first: _Estimate, first_matches: _Matches, src: np.ndarray, tgt: np.ndarray,
                          pyr_src: Pyramid, pyr_tgt: Pyramid, scorer: FitScorer, timer: StageTimer,
@@ -428,7 +444,8 @@ class FlatRegistrar:
             if best.scale != 1.0:
                 which += f", both clouds scaled by {best.scale:g}"
         progress.chosen = "network" if best.proposer == "flat" else best.proposer
-        best.warnings.insert(0, f"heading search: {which} fits {best_fit:.3f} of the source within "
+        counted = "steep-surface points" if search.steep_surfaces else "points"
+        best.warnings.insert(0, f"heading search: {which} fits {best_fit:.3f} of the source's {counted} within "
                                 f"{search.fit_radius:g} m; the first estimate ({straight}) is replaced")
         best.warnings += notes
         return best, progress, answers
@@ -503,7 +520,8 @@ class FlatRegistrar:
         first, first_matches = self._estimate(src, tgt, pyr_src, pyr_tgt, initial_guess, timer)
         chosen, progress, answers = first, None, []
         with timer.stage("calibration"):   # the fits of the search and the evidence share the target's KD-tree
-            scorer = FitScorer(pyr_src.points[0].cpu().numpy(), pyr_tgt.points[0].cpu().numpy(),
+            scorer = FitScorer(self._fit_points(pyr_src.points[0].cpu().numpy()),
+                               self._fit_points(pyr_tgt.points[0].cpu().numpy()),
                                0.5 * float(self.cfg["preprocessing"]["voxel_size"]))
         if self._search_wanted(first, scorer, timer):
             chosen, progress, answers = self._search_headings(first, first_matches, src, tgt, pyr_src, pyr_tgt,

@@ -12,9 +12,10 @@ the ones before it leave (:func:`flat_ros.registration.estimation.sequential_est
 trusted pairs: with a calibration (:mod:`flat_ros.registration.calibration`) it runs only when the first estimate
 failed or the default gate (``min_p_correct``) rejects it, and it ends at the first candidate that wins and is
 accepted; without one, when the confidence is below ``heading_search.below_confidence`` (0.03). It weighs, in
-this order, the further RANSAC hypotheses of the first matches, the answer of a classical global registration
-(``classical``: KISS-Matcher in the shipped presets, rotation invariant and about 0.3 s a real scan pair, so turned
-pairs and real scans the network has not learnt still get a candidate), then each of ``angles_deg`` at each scale,
+this order, the answer of a classical global registration (``classical``: KISS-Matcher in the shipped presets,
+rotation invariant and about 0.3 s a real scan pair, so turned pairs and real scans the network has not learnt
+still get a candidate; first, because a first estimate that spends most of the budget must not leave it out), the
+further RANSAC hypotheses of the first matches, then each of ``angles_deg`` at each scale,
 and keeps the candidate that fits best, if its fit beats the first one's by ``min_fit_gain``. The outdoor presets
 try 90, 180 and 270 degrees (180 for loops closed driving the other way: the first 48 pairs of the KITTI-protocol
 test set with the source turned by 180 degrees register none without the search) and 3 hypotheses per heading,
@@ -31,6 +32,9 @@ final transform. Confidence cannot choose here: a turned source's right estimate
 than the straight source's wrong one (sim-outdoor-00600002: 12 against 25); the geometry decides, at a radius
 below the voxel (outdoor 0.3 m of 0.6 m): at 1 m a straight street seen from its other end fits better flipped than
 true (sim-outdoor-00600094: 0.735 of the source against the truth's 0.643; at 0.3 m 0.243 against 0.440).
+With ``steep_surfaces`` (the outdoor presets) the fit, and the clouds the classical candidate sees, hold only the
+points on steep surfaces (:mod:`flat_ros.geometry.surfaces`): a spinning LiDAR samples the ground in rings fixed to
+the sensor, so on all points "no motion" fits about as well as the truth on a road lined by parallel structure.
 
 The turn is about the source frame's z axis through its origin, so the search assumes a level sensor with z up
 (REP 103: LiDAR on a ground vehicle); the correspondences of a turned source are mapped back into the source frame
@@ -80,6 +84,7 @@ class HeadingSearch:
     hypotheses: int = 1
     scales: tuple[float, ...] = ()
     classical: str | None = None
+    steep_surfaces: bool = False
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.below_confidence <= 1.0:
@@ -110,7 +115,8 @@ class HeadingSearch:
         section = cfg.get(SECTION) or {}
         if not isinstance(section, dict):
             raise ValueError(f"{SECTION} must be a mapping, got {type(section).__name__}")
-        known = {"below_confidence", "angles_deg", "min_fit_gain", "fit_radius", "hypotheses", "scales", "classical"}
+        known = {"below_confidence", "angles_deg", "min_fit_gain", "fit_radius", "hypotheses", "scales", "classical",
+                 "steep_surfaces"}
         unknown = sorted(set(section) - known)
         if unknown:
             raise ValueError(f"{SECTION}: unknown keys {unknown} (known: {sorted(known)})")
@@ -119,6 +125,9 @@ class HeadingSearch:
         for key, values in (("angles_deg", angles), ("scales", scales)):
             if not isinstance(values, (list, tuple)):
                 raise ValueError(f"{SECTION}.{key} must be a list of numbers, got {values!r}")
+        steep = section.get("steep_surfaces", False)
+        if not isinstance(steep, bool):
+            raise ValueError(f"{SECTION}.steep_surfaces must be true or false, got {steep!r}")
         try:
             return cls(below_confidence=float(section.get("below_confidence", 0.0)),
                        angles_deg=tuple(float(a) for a in angles),
@@ -126,7 +135,7 @@ class HeadingSearch:
                        min_fit_gain=float(section.get("min_fit_gain", 0.0)),
                        fit_radius=float(section.get("fit_radius", 1.0)),
                        hypotheses=_integer(section.get("hypotheses", 1), "hypotheses"),
-                       classical=section.get("classical"))
+                       classical=section.get("classical"), steep_surfaces=steep)
         except (TypeError, ValueError) as error:
             if str(error).startswith(SECTION):
                 raise
