@@ -86,7 +86,7 @@ loss:
   negative_margin: 1.4             # Delta_n
   log_scale: 24.0                  # initial circle-loss scale omega (learned, >= 1)
   overlap_weight: 1.0              # weight of the overlap-score BCE (our addition; the paper is silent)
-heading_search:                    # answers the gate rejects: further hypotheses, KISS-Matcher, turns about z (level LiDAR)
+heading_search:                    # answers the gate rejects: KISS-Matcher, further hypotheses, turns about z (level LiDAR)
   below_confidence: 0.03           # search when the gate rejects the first estimate (no calibration: below this; 0: never)
   angles_deg: [90, 180, 270]       # turns tried (180: loops closed driving the other way)
   min_fit_gain: 0.01               # a candidate replaces the estimate only if its fit is higher by this much
