@@ -308,8 +308,9 @@ class FlatRegistrar:
                     pyr_src: Pyramid, pyr_tgt: Pyramid, timer: StageTimer, notes: list[str], deadline: Deadline,
                     progress: SearchProgress) -> Iterator[_Hypothesis]:
         """What the heading search weighs against the first estimate, lazily: the classical registration's answer
-        (with its own matches as the correspondences; first, as the cheapest candidate that does not depend on
-        the network), the further RANSAC hypotheses of the first estimate's matches, then up to
+        (with its own matches as the correspondences; first, because it does not depend on the network and a first
+        estimate that spends most of the budget must not leave it out), the further RANSAC hypotheses of the first
+        estimate's matches, then up to
         ``hypotheses`` of each other view's (turned source, scaled clouds); no further network
         pass or RANSAC once ``deadline`` has passed (``progress`` says so). The target's encoding at each scale is
         computed once and shared by every turn of the source. None starts from the initial guess: the first
