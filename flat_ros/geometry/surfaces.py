@@ -50,4 +50,4 @@ def steep_surface_points(points: np.ndarray, radius: float) -> np.ndarray:
     ``MIN_STEEP_SHARE`` of them are: a fit on a handful of points would say less than one on the whole cloud."""
     points = np.asarray(points)
     mask = steep_surface_mask(points, radius)
-    return points[mask] if mask.sum() >= MIN_STEEP_SHARE * len(points) and mask.any() else points
+    return points[mask] if mask.sum() >= MIN_STEEP_SHARE * len(points) else points
