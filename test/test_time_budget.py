@@ -46,8 +46,8 @@ def test_a_small_budget_stops_the_search_and_says_so(doubtful_pair, first_only):
     """A budget a little above the first estimate's time lets the search start but not finish (no calibration: its
     gate could end the search at a trusted candidate before the budget does)."""
     budget = first_only.seconds + 0.05
-    result = FlatRegistrar("outdoor", time_budget_s=budget, use_calibration=False).register(doubtful_pair.source,
-                                                                                             doubtful_pair.target)
+    registrar = FlatRegistrar("outdoor", time_budget_s=budget, use_calibration=False)
+    result = registrar.register(doubtful_pair.source, doubtful_pair.target)
     progress = result.heading_search
     assert progress["stopped_by_budget"] and progress["views_run"] < progress["views_total"], progress
     assert any(w.startswith(f"time budget of {budget:g} s spent") and "best answer found so far" in w
