@@ -171,10 +171,10 @@ class FlatRegistrar:
         self.calibration, self.calibration_warning = load_for_weights(path) if use_calibration else (None, "")
         if self.calibration is not None and self.calibration.steep_surfaces != self.heading_search.steep_surfaces:
             counted = {True: "steep-surface points", False: "all points"}
-            self.calibration_warning = "; ".join(filter(None, [self.calibration_warning, (
-                f"the calibration's fits counted {counted[self.calibration.steep_surfaces]}, this preset's count "
-                f"{counted[self.heading_search.steep_surfaces]} (heading_search.steep_surfaces): p_correct may be "
-                "off; refit with flat-ros calibrate")]))
+            mismatch = (f"the calibration's fits counted {counted[self.calibration.steep_surfaces]}, this preset's "
+                        f"count {counted[self.heading_search.steep_surfaces]} (heading_search.steep_surfaces): "
+                        "p_correct may be off; refit with flat-ros calibrate")
+            self.calibration_warning = "; ".join(w for w in (self.calibration_warning, mismatch) if w)
         if self.calibration_warning:
             LOG.warning("flat_ros: %s", self.calibration_warning)
         preset_gate = checked_min_p_correct(self.cfg.get("min_p_correct"))
