@@ -95,11 +95,15 @@ heading_search:                    # answers the gate rejects: KISS-Matcher, fur
   scales: [1.15]                   # input scales tried besides 1, every heading at each (trained with scales 0.8-1.2)
   classical: kiss_matcher          # also weigh this classical global registration's answer, refined (null: none)
   steep_surfaces: true             # fits and the classical candidate count walls, poles, facades, not the ground's rings
+  bev_correlation:                 # candidates from both scans' plans seen from above, slid over each other at every yaw
+    cell: 0.5                      # grid cell (m)
+    yaw_step_deg: 5                # yaws tried: 0, 5, ..., 355
+    candidates: 6                  # best distinct poses refined by ICP and weighed (first, before KISS-Matcher)
 baselines:                         # classical methods of --method and --baselines (flat-ros benchmark)
   fpfh_ransac:
     voxel_size: 0.5
   kiss_matcher:
     voxel_size: 0.3                # the KISS-Matcher authors' setting for LiDAR scans
-time_budget_s: 1.5                 # s per pair, search included (null: no limit); median within 1.5x FPFH on train-range pairs
+time_budget_s: 2.0                 # s per pair, search included (null: no limit); on 63 train-range pairs 54 right at 2 s, 50 at 1.5 s
 protocol: kitti                    # the success criterion p_correct estimates: RRE < 5 deg and RTE < 2 m
 min_p_correct: null                 # default gate: accept when p_correct >= this (null: the value stored with the calibration)

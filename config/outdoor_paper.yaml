@@ -93,6 +93,10 @@ heading_search:                    # a doubtful estimate is retried with the sou
   hypotheses: 3                    # RANSAC hypotheses per heading (sequential: each on the matches the others leave)
   scales: [1.15]                   # input scales tried besides 1, every heading at each (trained with scales 0.8-1.2)
   steep_surfaces: true             # fits and the classical candidate count walls, poles, facades, not the ground's rings
+  bev_correlation:                 # candidates from both scans' plans seen from above, slid over each other at every yaw
+    cell: 0.5                      # grid cell (m)
+    yaw_step_deg: 5                # yaws tried: 0, 5, ..., 355
+    candidates: 6                  # best distinct poses refined by ICP and weighed (first, before KISS-Matcher)
 baselines:                         # classical methods of --method and --baselines (flat-ros benchmark)
   fpfh_ransac:
     voxel_size: 0.5

@@ -11,3 +11,14 @@ def room(rng: np.random.Generator, n: int) -> np.ndarray:
     return np.where((face == 0)[:, None], np.c_[u[:, 0] * 4.0, u[:, 1] * 3.0, np.zeros(n)],
                     np.where((face == 1)[:, None], np.c_[u[:, 0] * 4.0, np.zeros(n), u[:, 1] * 2.5],
                              np.c_[np.zeros(n), u[:, 0] * 3.0, u[:, 1] * 2.5]))
+
+
+def turned_about_z(pair, yaw_deg: float):
+    """A simulator pair with its source turned by ``yaw_deg`` about z, the ground truth turned with it."""
+    from dataclasses import replace
+
+    turn = np.eye(4)
+    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+    turn[:2, :2] = [[c, -s], [s, c]]
+    return replace(pair, source=pair.source @ turn[:3, :3].T,
+                   T_target_source=pair.T_target_source @ np.linalg.inv(turn))

@@ -9,6 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
+from synthetic_clouds import turned_about_z
 
 from flat_ros.data.simulator import simulate_pair
 from flat_ros.evaluation.metrics import protocol_for_category, registration_rmse, rre_deg, rte
@@ -22,8 +23,8 @@ from flat_ros.registration.heading_search import FitScorer, HeadingSearch, rotat
 pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 SEARCH_OFF = {"heading_search": {"below_confidence": 0.0}}
-# The network's own views: no classical candidate.
-NETWORK_VIEWS = {"heading_search": {"classical": None}}
+# The network's own views: no classical or bird's-eye candidate.
+NETWORK_VIEWS = {"heading_search": {"classical": None, "bev_correlation": None}}
 # The search's outcomes below are those of the whole search: no time budget (whose reach depends on the CPU's load)
 # and no calibration (which ends the search at the first trusted winner), unless a test says otherwise.
 EXHAUSTIVE = {"time_budget_s": None, "use_calibration": False}
@@ -61,7 +62,7 @@ def test_settings_from_a_preset_and_off_without_a_section():
     ({"fit_radius": 0}, "fit_radius"),
     ({"fit_radius": "far"}, "must be numbers"),
     ({"below_confidnce": 0.1}, "unknown keys"),
-    ({"below_confidence": 0.1}, "angles_deg and scales are empty and classical is null"),
+    ({"below_confidence": 0.1}, "angles_deg and scales are empty and classical and bev_correlation are null"),
     ({"scales": [1.0]}, "other than 1"),
     ({"scales": [0.1]}, "scales must be input scales in"),
     ({"scales": [float("inf")]}, "scales must be input scales in"),
@@ -151,18 +152,14 @@ def test_a_pair_across_a_turn_is_registered_by_the_search(turn_pair):
 @pytest.fixture(scope="module")
 def turned_street():
     """A KITTI-protocol test pair (seed 1 300 008), its source turned by 120 degrees: the network alone misses it."""
-    pair = simulate_pair("outdoor", 1300008, (0.1, 0.95), separation_range_m=(10, 15))
-    turn = np.eye(4)
-    turn[:3, :3] = yaw_rotation(120.0)
-    return replace(pair, source=pair.source @ turn[:3, :3].T,
-                   T_target_source=pair.T_target_source @ np.linalg.inv(turn))
+    return turned_about_z(simulate_pair("outdoor", 1300008, (0.1, 0.95), separation_range_m=(10, 15)), 120.0)
 
 
 def test_the_classical_candidate_registers_a_turn_without_the_network_views(turned_street):
     """KISS-Matcher is rotation invariant: with no turned or scaled view and one hypothesis, the search registers
     the turned pair, and the result says the classical answer was kept."""
     only_classical = {"heading_search": {"angles_deg": [], "scales": [], "hypotheses": 1,
-                                         "classical": "kiss_matcher"}}
+                                         "classical": "kiss_matcher", "bev_correlation": None}}
     alone = FlatRegistrar("outdoor", overrides=SEARCH_OFF).register(turned_street.source, turned_street.target)
     registrar = FlatRegistrar("outdoor", overrides=only_classical, **EXHAUSTIVE)
     result = registrar.register(turned_street.source, turned_street.target)
@@ -172,9 +169,10 @@ def test_the_classical_candidate_registers_a_turn_without_the_network_views(turn
     assert any(w.startswith("heading search: the kiss_matcher estimate, refined,") for w in result.warnings)
 
 
-def test_the_classical_candidate_is_weighed_before_the_network_s_own(turned_street, monkeypatch):
-    """The search's candidates come classical answer first (a first estimate that spends most of the budget must
-    not leave the cheapest candidate out), then further hypotheses of the first matches and the turned views."""
+def test_the_cheap_candidates_are_weighed_before_the_network_s_own(turned_street, monkeypatch):
+    """The search's candidates come bird's-eye candidates first (cheapest, and the strongest on real scans), then
+    the classical answer (a first estimate that spends most of the budget must not leave them out), then further
+    hypotheses of the first matches and the turned views."""
     registrar = FlatRegistrar("outdoor", **EXHAUSTIVE)
     weighed: list[tuple[str, float, int]] = []
     hypotheses = registrar._hypotheses
@@ -186,9 +184,11 @@ def test_the_classical_candidate_is_weighed_before_the_network_s_own(turned_stre
 
     monkeypatch.setattr(registrar, "_hypotheses", recording)
     registrar.register(turned_street.source, turned_street.target)
-    assert weighed[0] == ("kiss_matcher", 0.0, 0), weighed
-    assert weighed[1:3] == [("flat", 0.0, 1), ("flat", 0.0, 2)], weighed
-    assert any(heading != 0.0 for _, heading, _ in weighed[3:]), weighed
+    bev = registrar.heading_search.bev.candidates
+    assert weighed[:bev] == [("bev_correlation", 0.0, 0)] * bev, weighed
+    assert weighed[bev] == ("kiss_matcher", 0.0, 0), weighed
+    assert weighed[bev + 1:bev + 3] == [("flat", 0.0, 1), ("flat", 0.0, 2)], weighed
+    assert any(heading != 0.0 for _, heading, _ in weighed[bev + 3:]), weighed
 
 
 def test_with_a_calibration_the_search_ends_at_the_first_trusted_winner(turned_street):
@@ -245,8 +245,8 @@ def test_a_loop_closed_driving_the_other_way_is_registered_at_180_degrees():
 @pytest.mark.ros
 def test_the_node_publishes_a_reversed_loop_closure_with_its_turn(harness_factory):
     """Through the live node over Fast DDS (pair mode, outdoor preset as shipped): the reversed pair above is
-    registered, and ``~/quality`` says which candidate the search kept (the network at 180 degrees, or the
-    rotation-invariant classical answer at the source's own heading)."""
+    registered, and ``~/quality`` says which candidate the search kept (the network at 180 degrees, or a
+    bird's-eye or the rotation-invariant classical answer at the source's own heading)."""
     from flat_ros.ros.messages import matrix_from_pose
     from node_harness import stamp, wait_for
 
@@ -261,7 +261,7 @@ def test_the_node_publishes_a_reversed_loop_closure_with_its_turn(harness_factor
     assert wait_for(lambda: harness.messages("quality"), 120.0)
     verdict = harness.quality(stamp(10.0))
     kept = (verdict["answer_from"], float(verdict["source_heading_deg"]))
-    assert kept in (("network", 180.0), ("kiss_matcher", 0.0)), verdict
+    assert kept in (("network", 180.0), ("bev_correlation", 0.0), ("kiss_matcher", 0.0)), verdict
     assert wait_for(lambda: harness.messages("pose"), 10.0), verdict
     T = matrix_from_pose(harness.messages("pose")[0].pose)
     assert rre_deg(T, truth) < 5.0 and rte(T, truth) < 2.0

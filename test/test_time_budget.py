@@ -66,7 +66,7 @@ def test_without_a_budget_the_search_weighs_every_view(doubtful_pair):
 
 
 def test_the_preset_budget_is_read_and_checked():
-    assert FlatRegistrar("outdoor").time_budget_s == time_budget_from_config({"time_budget_s": 1.5}) == 1.5
+    assert FlatRegistrar("outdoor").time_budget_s == time_budget_from_config({"time_budget_s": 2.0}) == 2.0
     assert time_budget_from_config({}) is None and checked_time_budget(None) is None
     for bad in (-1.0, float("nan"), float("inf"), "soon", True):
         with pytest.raises(ValueError, match="time_budget_s"):

@@ -18,6 +18,8 @@ from flat_ros.geometry.pyramid import Pyramid, build_pyramid
 from flat_ros.geometry.surfaces import NORMAL_RADIUS_VOXELS, steep_surface_points
 from flat_ros.model.checkpoint import load_weights
 from flat_ros.model.flat import FLAT
+from flat_ros.registration.bev_correlation import KEY as BEV_KEY
+from flat_ros.registration.bev_correlation import support
 from flat_ros.registration.calibration import (Evidence, checked_min_p_correct, distinct, gather_evidence,
                                                load_for_weights, success_protocol, tolerance_moves)
 from flat_ros.registration.estimation import estimate_transform, sequential_estimates
@@ -117,6 +119,8 @@ class _Hypothesis:
     index: int
     scale: float
     proposer: str = "flat"   # who proposed the transform: the network's matches, or a classical registration
+    #: Paid for once computed: refined and scored even past the budget (a classical answer, the best bird's-eye one).
+    prepaid: bool = False
 
 
 class FlatRegistrar:
@@ -305,8 +309,8 @@ class FlatRegistrar:
                          confidence, patch, hypothesis, scale, matches.predicted_overlap, proposer)
 
     def _hypotheses(self, first: _Estimate, first_matches: _Matches, src: np.ndarray, tgt: np.ndarray,
-                    pyr_src: Pyramid, pyr_tgt: Pyramid, timer: StageTimer, notes: list[str], deadline: Deadline,
-                    progress: SearchProgress) -> Iterator[_Hypothesis]:
+                    pyr_src: Pyramid, pyr_tgt: Pyramid, scorer: FitScorer, timer: StageTimer, notes: list[str],
+                    deadline: Deadline, progress: SearchProgress) -> Iterator[_Hypothesis]:
         """What the heading search weighs against the first estimate, lazily: the classical registration's answer
         (with its own matches as the correspondences; first, because it does not depend on the network and a first
         estimate that spends most of the budget must not leave it out), the further RANSAC hypotheses of the first
@@ -318,6 +322,11 @@ class FlatRegistrar:
         superpoints) is skipped, and ``notes`` says so."""
         count = self.heading_search.hypotheses
         cfg = self.cfg["estimation"]
+        if self.heading_search.bev is not None:
+            if deadline.spent():
+                progress.stopped_by_budget = True
+                return
+            yield from self._bev_hypotheses(scorer, first_matches, timer)
         if self.classical is not None:
             if deadline.spent():
                 progress.stopped_by_budget = True
@@ -331,7 +340,7 @@ class FlatRegistrar:
                 T, corr = proposal.T_target_source, proposal.correspondences
                 inliers, rmse = corr.consensus(T, float(cfg["ransac_distance"]))
                 matches = _Matches(corr, np.arange(len(corr)), None, first_matches.predicted_overlap)
-                yield _Hypothesis(matches, (T, inliers, rmse), 0.0, 0, 1.0, self.classical.name)
+                yield _Hypothesis(matches, (T, inliers, rmse), 0.0, 0, 1.0, self.classical.name, prepaid=True)
             else:
                 notes.append(f"heading search: the {self.classical.name} candidate failed: {proposal.reason}")
         if not first.failure and first.inlier_mask.any() and count > 1:
@@ -369,6 +378,21 @@ class FlatRegistrar:
             for k, estimate in enumerate(estimates):
                 yield _Hypothesis(matches, estimate, angle, k, scale)
 
+    def _bev_hypotheses(self, scorer: FitScorer, first_matches: _Matches, timer: StageTimer) -> Iterator[_Hypothesis]:
+        """The bird's-eye correlation's candidates (:mod:`flat_ros.registration.bev_correlation`) over the points
+        the fit counts, best first, each with its support as matches, counted at the network's RANSAC distance."""
+        settings = self.heading_search.bev
+        source, target = scorer.source, np.asarray(scorer.tree.data)
+        with timer.stage("bev_correlation"):
+            candidates = settings.candidates_of(source, target)
+        for candidate in candidates:
+            T = candidate.T_target_source
+            with timer.stage("bev_correlation"):
+                corr = support(source, target, T, settings.cell)
+                inliers, rmse = corr.consensus(T, float(self.cfg["estimation"]["ransac_distance"]))
+            matches = _Matches(corr, np.arange(len(corr)), None, first_matches.predicted_overlap)
+            yield _Hypothesis(matches, (T, inliers, rmse), 0.0, 0, 1.0, BEV_KEY)
+
     def _classical_view(self, cloud: np.ndarray) -> np.ndarray:
         """``cloud`` as the classical candidate sees it: at most ``refinement.max_points`` points (a seeded
         subset; all of them without that key), and with ``steep_surfaces`` only those on steep surfaces."""
@@ -402,10 +426,9 @@ class FlatRegistrar:
         best, best_fit = None, -1.0
         notes: list[str] = []
         answers = [] if first.failure else [first.T_final]
-        for hypothesis in self._hypotheses(first, first_matches, src, tgt, pyr_src, pyr_tgt, timer, notes, deadline,
-                                           progress):
-            # the classical answer is paid for once computed: it is refined and scored even past the budget
-            if deadline.spent() and hypothesis.proposer == "flat":
+        for hypothesis in self._hypotheses(first, first_matches, src, tgt, pyr_src, pyr_tgt, scorer, timer, notes,
+                                           deadline, progress):
+            if deadline.spent() and not hypothesis.prepaid:
                 progress.stopped_by_budget = True
                 break
             to_beat = max(best_fit, -1.0 if first_fit is None else first_fit + search.min_fit_gain)

@@ -1,7 +1,7 @@
-"""Heading search: when the learned estimate is doubtful, weigh other candidates - the source presented to the
-network turned about its z axis, both clouds presented at other scales, further RANSAC hypotheses of each such
-view's matches and a classical global registration's answer - and keep the one whose registration fits the clouds
-best.
+"""Heading search: when the learned estimate is doubtful, weigh other candidates - poses from the two scans' plans
+seen from above, a classical global registration's answer, further RANSAC hypotheses of the network's matches, the
+source presented to the network turned about its z axis and both clouds presented at other scales - and keep the
+one whose registration fits the clouds best.
 
 Why: the outdoor network is trained as the paper trains on KITTI, with no rotation augmentation, so its KPConv
 features depend on the heading a scan is seen at. Pairs taken across a 90-degree turn, or a loop closed driving the
@@ -12,10 +12,12 @@ the ones before it leave (:func:`flat_ros.registration.estimation.sequential_est
 trusted pairs: with a calibration (:mod:`flat_ros.registration.calibration`) it runs only when the first estimate
 failed or the default gate (``min_p_correct``) rejects it, and it ends at the first candidate that wins and is
 accepted; without one, when the confidence is below ``heading_search.below_confidence`` (0.03). It weighs, in
-this order, the answer of a classical global registration (``classical``: KISS-Matcher in the shipped presets,
-rotation invariant and about 0.3 s a real scan pair, so turned pairs and real scans the network has not learnt
-still get a candidate; first, because a first estimate that spends most of the budget must not leave it out), the
-further RANSAC hypotheses of the first matches, then each of ``angles_deg`` at each scale,
+this order, the bird's-eye candidates (``bev_correlation``, the outdoor presets: the source's plan slid over the
+target's at every yaw, :mod:`flat_ros.registration.bev_correlation`; about 0.2 s and an ICP each), the answer of
+a classical global registration (``classical``: KISS-Matcher in the shipped presets, rotation invariant and about
+0.3 s a real scan pair), both first because they do not depend on the network and a first estimate that spends
+most of the budget must not leave them out, then the further RANSAC hypotheses of the first matches, then each of
+``angles_deg`` at each scale,
 and keeps the candidate that fits best, if its fit beats the first one's by ``min_fit_gain``. The outdoor presets
 try 90, 180 and 270 degrees (180 for loops closed driving the other way: the first 48 pairs of the KITTI-protocol
 test set with the source turned by 180 degrees register none without the search) and 3 hypotheses per heading,
@@ -52,6 +54,8 @@ import torch
 from scipy.spatial import cKDTree
 
 from flat_ros.geometry.pyramid import Pyramid
+from flat_ros.registration.bev_correlation import KEY as BEV_KEY
+from flat_ros.registration.bev_correlation import BevCorrelation
 from flat_ros.geometry.transforms import apply_transform
 
 SECTION = "heading_search"
@@ -85,6 +89,7 @@ class HeadingSearch:
     scales: tuple[float, ...] = ()
     classical: str | None = None
     steep_surfaces: bool = False
+    bev: BevCorrelation | None = None
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.below_confidence <= 1.0:
@@ -98,10 +103,10 @@ class HeadingSearch:
         if self.classical not in CLASSICAL:
             raise ValueError(f"{SECTION}.classical must be one of {[c for c in CLASSICAL if c]} or null, got "
                              f"{self.classical!r}")
-        if self.below_confidence > 0.0 and not (self.angles_deg or self.scales or self.classical):
+        if self.below_confidence > 0.0 and not (self.angles_deg or self.scales or self.classical or self.bev):
             raise ValueError(f"{SECTION}.below_confidence is {self.below_confidence} but angles_deg and scales are "
-                             "empty and classical is null: give the turns or scales to try (outdoor presets: "
-                             "angles_deg [90, 180, 270], scales [1.15]) or set below_confidence to 0")
+                             f"empty and classical and {BEV_KEY} are null: give the turns or scales to try (outdoor "
+                             "presets: angles_deg [90, 180, 270], scales [1.15]) or set below_confidence to 0")
         if not 0.0 <= self.min_fit_gain < 1.0:
             raise ValueError(f"{SECTION}.min_fit_gain must be in [0, 1), got {self.min_fit_gain}")
         if not 1 <= self.hypotheses <= MAX_HYPOTHESES:
@@ -116,7 +121,7 @@ class HeadingSearch:
         if not isinstance(section, dict):
             raise ValueError(f"{SECTION} must be a mapping, got {type(section).__name__}")
         known = {"below_confidence", "angles_deg", "min_fit_gain", "fit_radius", "hypotheses", "scales", "classical",
-                 "steep_surfaces"}
+                 "steep_surfaces", BEV_KEY}
         unknown = sorted(set(section) - known)
         if unknown:
             raise ValueError(f"{SECTION}: unknown keys {unknown} (known: {sorted(known)})")
@@ -135,7 +140,8 @@ class HeadingSearch:
                        min_fit_gain=float(section.get("min_fit_gain", 0.0)),
                        fit_radius=float(section.get("fit_radius", 1.0)),
                        hypotheses=_integer(section.get("hypotheses", 1), "hypotheses"),
-                       classical=section.get("classical"), steep_surfaces=steep)
+                       classical=section.get("classical"), steep_surfaces=steep,
+                       bev=BevCorrelation.from_section(section.get(BEV_KEY)))
         except (TypeError, ValueError) as error:
             if str(error).startswith(SECTION):
                 raise
@@ -241,8 +247,8 @@ class SearchProgress:
     candidates_pruned: int = 0
     stopped_by_budget: bool = False
     stopped_when_trusted: bool = False
-    #: The answer kept: "first" (the first estimate), "network" (another hypothesis or view of the network's) or
-    #: the classical registration's name.
+    #: The answer kept: "first" (the first estimate), "network" (another hypothesis or view of the network's),
+    #: "bev_correlation" (a bird's-eye candidate) or the classical registration's name.
     chosen: str = "first"
 
     def as_dict(self) -> dict[str, int | bool | str]:

@@ -91,8 +91,7 @@ SPECS: tuple[ParamSpec, ...] = (
     _spec("estimator", "", "estimation", "Transform estimator (flat); empty: the preset's.", choices=ESTIMATORS),
     _spec("heading_search_below_confidence", -1.0, "estimation", "Heading search switch (flat): when the default "
           "gate rejects the first estimate (without a calibration: when its confidence is below this), weigh "
-          "the classical candidate, further RANSAC hypotheses, the source turned about z and a finer view "
-          "(shipped presets 0.03); 0: off, -1: the preset's.",
+          "the heading search's candidates (shipped presets 0.03); 0: off, -1: the preset's.",
           low=-1.0, high=1.0),
     _spec("time_budget_s", -1.0, "estimation", "Seconds per pair after which the heading search adds no candidate "
           "and returns the best answer so far (flat); 0: the first estimate, -1: the preset's.",

@@ -1,0 +1,179 @@
+"""Bird's-eye correlation: candidate poses of a level LiDAR scan pair from the overlap of their occupancy grids seen
+from above, over every yaw.
+
+Why: on real LiDAR pairs the network's answer often fails in one of two ways a search over poses in the ground
+plane can undo: the source turned by a large yaw (a hand-held sensor, a loop driven the other way), or the right
+rotation with the scan left where it was (a road lined by parallel banks, where the ground rings of a spinning
+LiDAR fit a zero motion). For a sensor with z up (REP 103), the pose between two scans is mostly a yaw and a shift
+in x and y, and the walls, poles and facades a scan sees (:mod:`flat_ros.geometry.surfaces`) form a plan of the
+place. So the source's plan, turned by each yaw in turn, is slid over the target's by one FFT correlation, and the
+peaks are the shifts at which most of the source's occupied cells land on the target's. The target's plan is
+blurred by a cell so that a shift or a yaw between grid steps still scores.
+
+The candidates are coarse (a cell, half a yaw step): they are meant to be refined by ICP and weighed by their fit,
+as the heading search does (:mod:`flat_ros.registration.heading_search`). Their support is the source points that
+lie within a cell of a target point under the candidate, as matches: what the calibration counts as consensus.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.ndimage import gaussian_filter, maximum_filter
+from scipy.spatial import cKDTree
+
+from flat_ros.registration.result import Correspondences
+
+#: Largest grid side (cells): bounds the FFT's cost whatever the clouds' extent (at 0.5 m cells: +-128 m).
+MAX_GRID_CELLS = 512
+#: Peaks kept per yaw: the best shift and the best one away from it (a street's slide is the usual rival).
+PEAKS_PER_YAW = 2
+#: Most candidates a search may weigh (each costs an ICP).
+MAX_CANDIDATES = 20
+#: Side of the window (cells) a peak is the largest in.
+PEAK_WINDOW_CELLS = 9
+
+
+#: The preset key of these settings, inside ``heading_search``.
+KEY = "bev_correlation"
+NAME = f"heading_search.{KEY}"
+
+
+@dataclass(frozen=True)
+class BevCorrelation:
+    """The ``heading_search.bev_correlation`` settings: the grid cell (m), the yaw step (degrees) and how many
+    candidates the search weighs."""
+
+    cell: float
+    yaw_step_deg: float
+    candidates: int
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.cell) and self.cell > 0.0):
+            raise ValueError(f"{NAME}.cell must be > 0 (m), got {self.cell}")
+        if not (math.isfinite(self.yaw_step_deg) and 0.0 < self.yaw_step_deg <= 180.0):
+            raise ValueError(f"{NAME}.yaw_step_deg must be in (0, 180], got {self.yaw_step_deg}")
+        if not 1 <= self.candidates <= MAX_CANDIDATES:
+            raise ValueError(f"{NAME}.candidates must be an integer in [1, {MAX_CANDIDATES}], got {self.candidates}")
+
+    @classmethod
+    def from_section(cls, section: Any) -> "BevCorrelation | None":
+        """The settings from the preset's mapping (None or absent: no bird's-eye candidates); unknown or missing
+        keys are errors."""
+        if section is None:
+            return None
+        if not isinstance(section, dict) or set(section) != {"cell", "yaw_step_deg", "candidates"}:
+            raise ValueError(f"{NAME} must be null or a mapping of cell, yaw_step_deg and candidates, got {section!r}")
+        count = section["candidates"]
+        if isinstance(count, bool) or not isinstance(count, (int, float)) or not float(count).is_integer():
+            raise ValueError(f"{NAME}.candidates must be an integer, got {count!r}")
+        try:
+            return cls(float(section["cell"]), float(section["yaw_step_deg"]), int(count))
+        except (TypeError, ValueError) as error:
+            if str(error).startswith(NAME):
+                raise
+            raise ValueError(f"{NAME}: cell and yaw_step_deg must be numbers ({error})") from None
+
+    def candidates_of(self, source: np.ndarray, target: np.ndarray) -> list["BevCandidate"]:
+        """:func:`bev_candidates` of two clouds with these settings."""
+        return bev_candidates(source, target, self.cell, self.yaw_step_deg, self.candidates)
+
+
+@dataclass(frozen=True)
+class BevCandidate:
+    """A candidate T_target_source (yaw about z and a shift in x, y) and the share of the source's occupied cells
+    it lays on the target's (blurred) occupied cells."""
+
+    T_target_source: np.ndarray
+    score: float
+
+
+def _grid_side(source: np.ndarray, target: np.ndarray, cell: float) -> int:
+    """The side (cells, a power of two) of a square grid centred on the origin that holds both clouds' xy."""
+    reach = max(float(np.abs(cloud[:, :2]).max()) if len(cloud) else 0.0 for cloud in (source, target))
+    side = 2 ** math.ceil(math.log2(max(2.0 * reach / cell + 2.0, 8.0)))
+    return min(side, MAX_GRID_CELLS)
+
+
+def occupancy(xy: np.ndarray, cell: float, side: int) -> np.ndarray:
+    """A (side, side) grid centred on the origin: 1 in every cell holding a point of ``xy`` (n, 2), else 0."""
+    index = np.floor(xy / cell).astype(np.int64) + side // 2
+    inside = ((index >= 0) & (index < side)).all(axis=1)
+    flat = np.zeros(side * side, dtype=np.float32)
+    flat[index[inside, 0] * side + index[inside, 1]] = 1.0
+    return flat.reshape(side, side)
+
+
+def _yaw_matrix(yaw: float) -> np.ndarray:
+    """The 4x4 rotation by ``yaw`` radians about z."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    return T
+
+
+def _peaks(correlation: np.ndarray, count: int) -> list[tuple[int, int, float]]:
+    """The ``count`` highest local maxima of a circular correlation (cells that are the largest within
+    PEAK_WINDOW_CELLS): a shift along a ridge next to a peak is the same answer, a second maximum on the ridge a
+    rival (a street's slide)."""
+    local = correlation == maximum_filter(correlation, size=PEAK_WINDOW_CELLS, mode="wrap")
+    rows, cols = np.nonzero(local)
+    values = correlation[rows, cols]
+    best = np.argsort(-values)[:count]
+    return [(int(rows[k]), int(cols[k]), float(values[k])) for k in best]
+
+
+def _same(a: BevCandidate, b: BevCandidate, yaw_step: float, cell: float) -> bool:
+    """Whether two candidates are one pose: yaws within a step and shifts within half a peak window."""
+    cos = float(np.clip((np.trace(a.T_target_source[:2, :2].T @ b.T_target_source[:2, :2])) / 2.0, -1.0, 1.0))
+    shift = float(np.linalg.norm(a.T_target_source[:2, 3] - b.T_target_source[:2, 3]))
+    return math.acos(cos) <= yaw_step * 1.01 and shift <= PEAK_WINDOW_CELLS // 2 * cell
+
+
+def bev_candidates(source: np.ndarray, target: np.ndarray, cell: float, yaw_step_deg: float,
+                   count: int) -> list[BevCandidate]:
+    """The ``count`` best distinct candidates T_target_source of the source's plan on the target's, best first,
+    over yaws 0, ``yaw_step_deg``, ... below 360 (``source``, ``target``: (n, 3) points, e.g. those on steep
+    surfaces). Empty when either cloud is."""
+    if not (cell > 0 and 0 < yaw_step_deg <= 180 and count >= 1):
+        raise ValueError(f"bev_candidates needs cell > 0, 0 < yaw_step_deg <= 180 and count >= 1, got {cell}, "
+                         f"{yaw_step_deg} and {count}")
+    if not len(source) or not len(target):
+        return []
+    side = _grid_side(source, target, cell)
+    target_grid = gaussian_filter(occupancy(target[:, :2], cell, side), sigma=1.0, mode="wrap")
+    target_spectrum = np.fft.rfft2(target_grid)
+    yaw_step = math.radians(yaw_step_deg)
+    found: list[BevCandidate] = []
+    for yaw in np.arange(0.0, 2.0 * math.pi - 1e-9, yaw_step):
+        turn = _yaw_matrix(float(yaw))
+        source_grid = occupancy(source[:, :2] @ turn[:2, :2].T, cell, side)
+        occupied = float(source_grid.sum())
+        if occupied == 0.0:
+            continue
+        # correlation[k] = sum_x target[x + k] source[x]: the source's plan shifted by k cells onto the target's
+        correlation = np.fft.irfft2(target_spectrum * np.conj(np.fft.rfft2(source_grid)), s=(side, side))
+        for i, j, value in _peaks(correlation, PEAKS_PER_YAW):
+            T = turn.copy()
+            T[:2, 3] = (np.array([i, j]) + side // 2) % side - side // 2
+            T[:2, 3] *= cell
+            found.append(BevCandidate(T, value / occupied))
+    found.sort(key=lambda candidate: -candidate.score)
+    kept: list[BevCandidate] = []
+    for candidate in found:
+        if not any(_same(candidate, other, yaw_step, cell) for other in kept):
+            kept.append(candidate)
+            if len(kept) == count:
+                break
+    return kept
+
+
+def support(source: np.ndarray, target: np.ndarray, T: np.ndarray, radius: float) -> Correspondences:
+    """The source points within ``radius`` of a target point under ``T``, paired with those target points: the
+    matches a candidate rests on."""
+    moved = source @ T[:3, :3].T + T[:3, 3]
+    distance, index = cKDTree(target).query(moved, k=1, distance_upper_bound=radius)
+    near = distance < radius
+    return Correspondences(source[near], target[index[near]], 1.0 - distance[near] / radius)
