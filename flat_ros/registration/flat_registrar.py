@@ -118,9 +118,9 @@ class _Hypothesis:
     heading_deg: float
     index: int
     scale: float
-    proposer: str = "flat"   # who proposed the transform: the network's matches, or a classical registration
-    #: Paid for once computed: refined and scored even past the budget (a classical answer, the best bird's-eye one).
-    prepaid: bool = False
+    #: Who proposed the transform: "flat" (the network's matches), the bird's-eye correlation or a classical
+    #: registration (by its name).
+    proposer: str = "flat"
 
 
 class FlatRegistrar:
@@ -311,13 +311,13 @@ class FlatRegistrar:
     def _hypotheses(self, first: _Estimate, first_matches: _Matches, src: np.ndarray, tgt: np.ndarray,
                     pyr_src: Pyramid, pyr_tgt: Pyramid, scorer: FitScorer, timer: StageTimer, notes: list[str],
                     deadline: Deadline, progress: SearchProgress) -> Iterator[_Hypothesis]:
-        """What the heading search weighs against the first estimate, lazily: the classical registration's answer
-        (with its own matches as the correspondences; first, because it does not depend on the network and a first
-        estimate that spends most of the budget must not leave it out), the further RANSAC hypotheses of the first
-        estimate's matches, then up to
-        ``hypotheses`` of each other view's (turned source, scaled clouds); no further network
-        pass or RANSAC once ``deadline`` has passed (``progress`` says so). The target's encoding at each scale is
-        computed once and shared by every turn of the source. None starts from the initial guess: the first
+        """What the heading search weighs against the first estimate, lazily: the bird's-eye candidates, the
+        classical registration's answer (with its own matches as the correspondences; both first, because they do
+        not depend on the network and a first estimate that spends most of the budget must not leave them out),
+        the further RANSAC hypotheses of the first estimate's matches, then up to ``hypotheses`` of each other
+        view's (turned source, scaled clouds); no further network pass or RANSAC once ``deadline`` has passed
+        (``progress`` says so). The target's encoding at each scale is computed once and shared by every turn of
+        the source. None starts from the initial guess: the first
         estimate already did when its learned estimate failed. A scale whose clouds cannot be prepared (too many
         superpoints) is skipped, and ``notes`` says so."""
         count = self.heading_search.hypotheses
@@ -340,7 +340,7 @@ class FlatRegistrar:
                 T, corr = proposal.T_target_source, proposal.correspondences
                 inliers, rmse = corr.consensus(T, float(cfg["ransac_distance"]))
                 matches = _Matches(corr, np.arange(len(corr)), None, first_matches.predicted_overlap)
-                yield _Hypothesis(matches, (T, inliers, rmse), 0.0, 0, 1.0, self.classical.name, prepaid=True)
+                yield _Hypothesis(matches, (T, inliers, rmse), 0.0, 0, 1.0, self.classical.name)
             else:
                 notes.append(f"heading search: the {self.classical.name} candidate failed: {proposal.reason}")
         if not first.failure and first.inlier_mask.any() and count > 1:
@@ -428,7 +428,8 @@ class FlatRegistrar:
         answers = [] if first.failure else [first.T_final]
         for hypothesis in self._hypotheses(first, first_matches, src, tgt, pyr_src, pyr_tgt, scorer, timer, notes,
                                            deadline, progress):
-            if deadline.spent() and not hypothesis.prepaid:
+            # the classical answer is paid for once computed: it is refined and scored even past the budget
+            if deadline.spent() and (self.classical is None or hypothesis.proposer != self.classical.name):
                 progress.stopped_by_budget = True
                 break
             to_beat = max(best_fit, -1.0 if first_fit is None else first_fit + search.min_fit_gain)
