@@ -97,7 +97,7 @@ def test_adapt_end_to_end_from_a_scan_directory_and_a_bag(tmp_path, capsys):
                "--device", "cpu", "--num-workers", "0"]
     assert main(command + ["--steps", "2"]) == 0
     report = json.loads((out / "report.json").read_text())
-    for key in ("before", "after", "fpfh_ransac"):
+    for key in ("before", "after", "before_network", "after_network", "fpfh_ransac"):
         assert SUMMARY_KEYS <= set(report[key]) and report[key]["pairs"] == report["data"]["holdout_pairs"]
     first, second = report["data"]["sequences"]
     assert first["pose_source"].startswith("KISS-ICP") and first["pseudo_poses"] and first["scans"] == 24
@@ -115,11 +115,12 @@ def test_adapt_end_to_end_from_a_scan_directory_and_a_bag(tmp_path, capsys):
     assert report["training"]["steps"] == 2 and report["training"]["augmentation"]["augment_yaw_deg"] == 180
     markdown = (out / "report.md").read_text()
     assert "FLAT before" in markdown and "FLAT after" in markdown and "FPFH + RANSAC" in markdown
+    assert "FLAT after, network alone (search off)" in markdown
     assert read_metadata(out / "weights.safetensors")["architecture"] == architecture(load_config("outdoor"))
     registrar = FlatRegistrar(preset="outdoor", weights=out / "weights.safetensors", device="cpu")
     assert registrar.trained and str(registrar.weights_path).endswith("weights.safetensors")
     last = capsys.readouterr().out.strip().splitlines()[-1]
-    assert set(json.loads(last)) == {"before", "after", "fpfh_ransac"}
+    assert set(json.loads(last)) == {"before", "after", "before_network", "after_network", "fpfh_ransac"}
 
     assert main(command + ["--steps", "3"]) == 2                      # never over a finished run unasked
     assert "--resume" in capsys.readouterr().err

@@ -2,8 +2,9 @@
 
 Mines training pairs from each recording's poses (refined and checked by ICP), holds back the end of each
 recording as validation, fine-tunes from the preset's weights on the mined pairs mixed with simulator pairs, and
-writes ``DIR/weights.safetensors``, ``DIR/report.json`` and ``DIR/report.md`` (before / after / FPFH + RANSAC on
-the held-back pairs). The work is done by ``flat_ros.training.adaptation``.
+writes ``DIR/weights.safetensors``, ``DIR/report.json`` and ``DIR/report.md`` (before / after, as the preset
+runs and as the network alone, and FPFH + RANSAC on the held-back pairs). The work is done by
+``flat_ros.training.adaptation``.
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from typing import Sequence
 
 from flat_ros.data.mining import FitChecks
 from flat_ros.data.sequences import parse_index_ranges
-from flat_ros.training.adaptation import AdaptSettings, SourceSpec, adapt
+from flat_ros.training.adaptation import SUMMARIES, AdaptSettings, SourceSpec, adapt
 
 NAME = "adapt"
 HELP = ("fine-tune FLAT on your own recordings (bags or scan directories): mined pairs, before/after report, "
@@ -101,5 +102,5 @@ def run(args: argparse.Namespace) -> int:
                              num_workers=args.num_workers, checks=replace(FitChecks(), min_fitness=args.min_fitness))
     report = adapt(sources_from(args), args.out, settings, resume=args.resume)
     if report:
-        print(json.dumps({key: report[key] for key in ("before", "after", "fpfh_ransac")}))
+        print(json.dumps({key: report[key] for key in SUMMARIES}))
     return 0

@@ -36,6 +36,10 @@ DATA_FILE = "data.json"
 WEIGHTS_FILE = "weights.safetensors"
 #: The training recipe an adaptation starts from, by the kind of the preset.
 RECIPES = {"outdoor": "train_outdoor_yaw", "indoor": "train_indoor_finetune"}
+#: The report's summaries of the held-back pairs (report.json keys) and their rows in report.md.
+SUMMARIES = {"before": "FLAT before", "after": "FLAT after",
+             "before_network": "FLAT before, network alone (search off)",
+             "after_network": "FLAT after, network alone (search off)", "fpfh_ransac": "FPFH + RANSAC"}
 #: Held-back pairs the trainer validates on while it runs (the report scores all of them).
 TRAINER_VAL_PAIRS = 8
 
@@ -228,16 +232,17 @@ def _summary(records: Sequence[PairRecord]) -> dict[str, Any]:
 
 
 def evaluate(out: Path, settings: AdaptSettings, init_weights: Path | None) -> dict[str, Any]:
-    """Score the held-back pairs: FLAT before (``init_weights``) and after (``out/weights.safetensors``) and
-    FPFH + RANSAC; write the per-pair records to ``out/holdout_records.json``; return the three summaries."""
+    """Score the held-back pairs: FLAT before (``init_weights``) and after (``out/weights.safetensors``), each as
+    the preset runs it and as the network alone (``*_network``: the first estimate, no search, whose classical
+    and bird's-eye candidates would not change with the weights), and FPFH + RANSAC; write the per-pair records
+    to ``out/holdout_records.json``; return the five summaries."""
     pairs = load_pairs(out / "pairs" / "val")
-    before = build_registrar("flat", settings.preset, str(init_weights) if init_weights else None, settings.device)
-    after = build_registrar("flat", settings.preset, str(out / WEIGHTS_FILE), settings.device)
-    fpfh = build_registrar("fpfh_ransac", settings.preset)
-    first = run_benchmark(pairs, [before, fpfh])
-    second = run_benchmark(pairs, [after])
-    records = {"before": [r for r in first if r.method == "flat"], "after": second,
-               "fpfh_ransac": [r for r in first if r.method == "fpfh_ransac"]}
+    weights = {"before": str(init_weights) if init_weights else None, "after": str(out / WEIGHTS_FILE)}
+    records = {"fpfh_ransac": run_benchmark(pairs, [build_registrar("fpfh_ransac", settings.preset)])}
+    for when, path in weights.items():
+        records[when] = run_benchmark(pairs, [build_registrar("flat", settings.preset, path, settings.device)])
+        records[f"{when}_network"] = run_benchmark(pairs, [build_registrar(
+            "flat", settings.preset, path, settings.device, time_budget_s=0.0)])
     (out / "holdout_records.json").write_text(
         json.dumps({k: [r.to_json() for r in v] for k, v in records.items()}, indent=1) + "\n", encoding="utf-8")
     return {k: _summary(v) for k, v in records.items()}
@@ -257,7 +262,7 @@ def report_markdown(report: dict[str, Any]) -> str:
              f"{report['data']['holdout_pairs']}, training pairs: {report['data']['train_pairs']}.", "",
              "| method | pairs | registered | recall (%) | RRE (deg) | RTE (m) | median s / pair |",
              "|---|---|---|---|---|---|---|"]
-    for key, label in (("before", "FLAT before"), ("after", "FLAT after"), ("fpfh_ransac", "FPFH + RANSAC")):
+    for key, label in SUMMARIES.items():
         row = report[key]
         lines.append(f"| {label} | {row['pairs']} | {row['registered']} | {_cell(row['recall'], 1, True)} | "
                      f"{_cell(row['rre_deg'], 2)} | {_cell(row['rte_m'], 3)} | {_cell(row['median_seconds'], 2)} |")
