@@ -17,8 +17,9 @@ def turned_about_z(pair, yaw_deg: float):
     """A simulator pair with its source turned by ``yaw_deg`` about z, the ground truth turned with it."""
     from dataclasses import replace
 
+    from flat_ros.registration.heading_search import yaw_rotation
+
     turn = np.eye(4)
-    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
-    turn[:2, :2] = [[c, -s], [s, c]]
+    turn[:3, :3] = yaw_rotation(yaw_deg)
     return replace(pair, source=pair.source @ turn[:3, :3].T,
                    T_target_source=pair.T_target_source @ np.linalg.inv(turn))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 from synthetic_clouds import turned_about_z
 
 from flat_ros.data.simulator import simulate_pair
@@ -93,7 +94,7 @@ def test_the_grid_is_bounded_whatever_the_extent(monkeypatch):
 def test_support_pairs_the_source_points_near_the_target():
     target = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]])
     source = np.array([[0.1, 0.0, 0.0], [3.0, 0.0, 0.0], [4.8, 0.0, 0.0]])
-    corr = support(source, target, np.eye(4), radius=0.5)
+    corr = support(source, cKDTree(target), np.eye(4), radius=0.5)
     assert len(corr) == 2
     np.testing.assert_allclose(corr.target, target)
     np.testing.assert_allclose(corr.scores, [0.8, 0.6])

@@ -24,6 +24,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter, maximum_filter
 from scipy.spatial import cKDTree
 
+from flat_ros.geometry.transforms import apply_transform, axis_angle_to_matrix, make_transform
 from flat_ros.registration.result import Correspondences
 
 #: Largest grid side (cells): bounds the FFT's cost whatever the clouds' extent (at 0.5 m cells: +-128 m).
@@ -106,14 +107,6 @@ def occupancy(xy: np.ndarray, cell: float, side: int) -> np.ndarray:
     return flat.reshape(side, side)
 
 
-def _yaw_matrix(yaw: float) -> np.ndarray:
-    """The 4x4 rotation by ``yaw`` radians about z."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    T = np.eye(4)
-    T[:2, :2] = [[c, -s], [s, c]]
-    return T
-
-
 def _peaks(correlation: np.ndarray, count: int) -> list[tuple[int, int, float]]:
     """The ``count`` highest local maxima of a circular correlation (cells that are the largest within
     PEAK_WINDOW_CELLS): a shift along a ridge next to a peak is the same answer, a second maximum on the ridge a
@@ -148,7 +141,7 @@ def bev_candidates(source: np.ndarray, target: np.ndarray, cell: float, yaw_step
     yaw_step = math.radians(yaw_step_deg)
     found: list[BevCandidate] = []
     for yaw in np.arange(0.0, 2.0 * math.pi - 1e-9, yaw_step):
-        turn = _yaw_matrix(float(yaw))
+        turn = make_transform(axis_angle_to_matrix(np.array([0.0, 0.0, yaw])), np.zeros(3))
         source_grid = occupancy(source[:, :2] @ turn[:2, :2].T, cell, side)
         occupied = float(source_grid.sum())
         if occupied == 0.0:
@@ -170,10 +163,9 @@ def bev_candidates(source: np.ndarray, target: np.ndarray, cell: float, yaw_step
     return kept
 
 
-def support(source: np.ndarray, target: np.ndarray, T: np.ndarray, radius: float) -> Correspondences:
-    """The source points within ``radius`` of a target point under ``T``, paired with those target points: the
-    matches a candidate rests on."""
-    moved = source @ T[:3, :3].T + T[:3, 3]
-    distance, index = cKDTree(target).query(moved, k=1, distance_upper_bound=radius)
+def support(source: np.ndarray, target: cKDTree, T: np.ndarray, radius: float) -> Correspondences:
+    """The source points within ``radius`` of a target point under ``T`` (``target``: the target's KD-tree, built
+    once per pair), paired with those target points: the matches a candidate rests on."""
+    distance, index = target.query(apply_transform(T, source), k=1, distance_upper_bound=radius)
     near = distance < radius
-    return Correspondences(source[near], target[index[near]], 1.0 - distance[near] / radius)
+    return Correspondences(source[near], np.asarray(target.data)[index[near]], 1.0 - distance[near] / radius)

@@ -388,7 +388,7 @@ class FlatRegistrar:
         for candidate in candidates:
             T = candidate.T_target_source
             with timer.stage("bev_correlation"):
-                corr = support(source, target, T, settings.cell)
+                corr = support(source, scorer.tree, T, settings.cell)
                 inliers, rmse = corr.consensus(T, float(self.cfg["estimation"]["ransac_distance"]))
             matches = _Matches(corr, np.arange(len(corr)), None, first_matches.predicted_overlap)
             yield _Hypothesis(matches, (T, inliers, rmse), 0.0, 0, 1.0, BEV_KEY)
