@@ -24,7 +24,8 @@ import numpy as np
 from scipy.ndimage import gaussian_filter, maximum_filter
 from scipy.spatial import cKDTree
 
-from flat_ros.geometry.transforms import apply_transform, axis_angle_to_matrix, make_transform
+from flat_ros.geometry.transforms import (apply_transform, axis_angle_to_matrix, make_transform,
+                                          rotation_error_deg, translation_error)
 from flat_ros.registration.result import Correspondences
 
 #: Largest grid side (cells): bounds the FFT's cost whatever the clouds' extent (at 0.5 m cells: +-128 m).
@@ -118,11 +119,11 @@ def _peaks(correlation: np.ndarray, count: int) -> list[tuple[int, int, float]]:
     return [(int(rows[k]), int(cols[k]), float(values[k])) for k in best]
 
 
-def _same(a: BevCandidate, b: BevCandidate, yaw_step: float, cell: float) -> bool:
+def _same(a: BevCandidate, b: BevCandidate, yaw_step_deg: float, cell: float) -> bool:
     """Whether two candidates are one pose: yaws within a step and shifts within half a peak window."""
-    cos = float(np.clip((np.trace(a.T_target_source[:2, :2].T @ b.T_target_source[:2, :2])) / 2.0, -1.0, 1.0))
-    shift = float(np.linalg.norm(a.T_target_source[:2, 3] - b.T_target_source[:2, 3]))
-    return math.acos(cos) <= yaw_step * 1.01 and shift <= PEAK_WINDOW_CELLS // 2 * cell
+    turn = rotation_error_deg(a.T_target_source[:3, :3], b.T_target_source[:3, :3])
+    shift = translation_error(a.T_target_source[:2, 3], b.T_target_source[:2, 3])
+    return turn <= yaw_step_deg * 1.01 and shift <= PEAK_WINDOW_CELLS // 2 * cell
 
 
 def bev_candidates(source: np.ndarray, target: np.ndarray, cell: float, yaw_step_deg: float,
@@ -156,7 +157,7 @@ def bev_candidates(source: np.ndarray, target: np.ndarray, cell: float, yaw_step
     found.sort(key=lambda candidate: -candidate.score)
     kept: list[BevCandidate] = []
     for candidate in found:
-        if not any(_same(candidate, other, yaw_step, cell) for other in kept):
+        if not any(_same(candidate, other, yaw_step_deg, cell) for other in kept):
             kept.append(candidate)
             if len(kept) == count:
                 break

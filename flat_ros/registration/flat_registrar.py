@@ -336,11 +336,9 @@ class FlatRegistrar:
                     proposal = self.classical.register(*(self._classical_view(cloud) for cloud in (src, tgt)))
                 except (RuntimeError, ValueError) as error:   # its failure must not cost the network's answers
                     proposal = RegistrationResult.failed(f"{self.classical.name} raised {error}", self.classical.name)
-            if proposal.success:   # its own matches support it, counted at the network's RANSAC distance
-                T, corr = proposal.T_target_source, proposal.correspondences
-                inliers, rmse = corr.consensus(T, float(cfg["ransac_distance"]))
-                matches = _Matches(corr, np.arange(len(corr)), None, first_matches.predicted_overlap)
-                yield _Hypothesis(matches, (T, inliers, rmse), 0.0, 0, 1.0, self.classical.name)
+            if proposal.success:
+                yield self._proposed(proposal.T_target_source, proposal.correspondences, first_matches,
+                                     self.classical.name)
             else:
                 notes.append(f"heading search: the {self.classical.name} candidate failed: {proposal.reason}")
         if not first.failure and first.inlier_mask.any() and count > 1:
@@ -388,10 +386,16 @@ class FlatRegistrar:
         for candidate in candidates:
             T = candidate.T_target_source
             with timer.stage("bev_correlation"):
-                corr = support(source, scorer.tree, T, settings.cell)
-                inliers, rmse = corr.consensus(T, float(self.cfg["estimation"]["ransac_distance"]))
-            matches = _Matches(corr, np.arange(len(corr)), None, first_matches.predicted_overlap)
-            yield _Hypothesis(matches, (T, inliers, rmse), 0.0, 0, 1.0, BEV_KEY)
+                hypothesis = self._proposed(T, support(source, scorer.tree, T, settings.cell), first_matches, BEV_KEY)
+            yield hypothesis
+
+    def _proposed(self, T: np.ndarray, corr: Correspondences, first_matches: _Matches,
+                  proposer: str) -> _Hypothesis:
+        """A transform proposed outside the network, as a hypothesis resting on its own matches (their consensus
+        counted at the network's RANSAC distance; the overlap head's score is the first view's)."""
+        inliers, rmse = corr.consensus(T, float(self.cfg["estimation"]["ransac_distance"]))
+        matches = _Matches(corr, np.arange(len(corr)), None, first_matches.predicted_overlap)
+        return _Hypothesis(matches, (T, inliers, rmse), 0.0, 0, 1.0, proposer)
 
     def _classical_view(self, cloud: np.ndarray) -> np.ndarray:
         """``cloud`` as the classical candidate sees it: at most ``refinement.max_points`` points (a seeded
