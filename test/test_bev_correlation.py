@@ -105,10 +105,10 @@ def test_support_pairs_the_source_points_near_the_target():
     ({"cell": 0.5, "yaw_step_deg": 5, "candidates": 6, "extra": 1}, "mapping of cell"),
     ({"cell": -1, "yaw_step_deg": 5, "candidates": 6}, "cell must be > 0"),
     ({"cell": 0.5, "yaw_step_deg": 270, "candidates": 6}, r"yaw_step_deg must be in \(0, 180\]"),
-    ({"cell": 0.5, "yaw_step_deg": 5, "candidates": True}, "candidates must be an integer"),
+    ({"cell": 0.5, "yaw_step_deg": 5, "candidates": True}, "candidates must be a number"),
     ({"cell": 0.5, "yaw_step_deg": 5, "candidates": 2.5}, "candidates must be an integer"),
     ({"cell": 0.5, "yaw_step_deg": 5, "candidates": 99}, r"candidates must be an integer in \[1, 20\]"),
-    ({"cell": "big", "yaw_step_deg": 5, "candidates": 6}, "cell and yaw_step_deg must be numbers"),
+    ({"cell": "big", "yaw_step_deg": 5, "candidates": 6}, "cell must be a number"),
 ])
 def test_bad_settings_name_the_key(section, message):
     with pytest.raises(ValueError, match=message) as error:

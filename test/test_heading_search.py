@@ -62,7 +62,7 @@ def test_settings_from_a_preset_and_off_without_a_section():
     ({"fit_radius": 0}, "fit_radius"),
     ({"fit_radius": "far"}, "must be numbers"),
     ({"below_confidnce": 0.1}, "unknown keys"),
-    ({"below_confidence": 0.1}, "angles_deg and scales are empty and classical and bev_correlation are null"),
+    ({"below_confidence": 0.1}, "empty and classical, bev_correlation and room_axes are null"),
     ({"scales": [1.0]}, "other than 1"),
     ({"scales": [0.1]}, "scales must be input scales in"),
     ({"scales": [float("inf")]}, "scales must be input scales in"),

@@ -31,19 +31,19 @@ def translation_constraint(points: np.ndarray, normal_radius: float) -> float:
         raise ValueError(f"normal_radius must be > 0, got {normal_radius}")
     if len(points) < 3:
         return 0.0
-    normals = _surface_normals(points, normal_radius)
+    normals = surface_normals(points, normal_radius)
     if len(normals) < 3:
         return 0.0
     information = normals.T @ normals / len(normals)
     return float(max(np.linalg.eigvalsh(information)[0], 0.0))
 
 
-def _surface_normals(points: np.ndarray, radius: float) -> np.ndarray:
+def surface_normals(points: np.ndarray, radius: float, count: int = _MAX_NORMALS) -> np.ndarray:
     """Unit normals (smallest eigenvectors of the neighbourhood covariances) at a strided subset of at most
-    ``_MAX_NORMALS`` points, of those with >= 3 neighbours within ``radius``; their signs are arbitrary (only
-    ``n n^T`` is used). Not open3d's ``estimate_normals``: it gives points without neighbours a default normal,
-    which would bias the mean."""
-    queries = points[::-(-len(points) // _MAX_NORMALS)]
+    ``count`` points, of those with >= 3 neighbours within ``radius``; their signs are arbitrary (only
+    ``n n^T`` is used, or their directions up to sign). Not open3d's ``estimate_normals``: it gives points without
+    neighbours a default normal, which would bias the mean."""
+    queries = points[::-(-len(points) // count)]
     distances, index = cKDTree(points).query(queries, k=min(_NORMAL_NEIGHBORS, len(points)),
                                              distance_upper_bound=radius)
     valid = np.isfinite(distances)

@@ -27,6 +27,7 @@ from scipy.spatial import cKDTree
 from flat_ros.geometry.transforms import (apply_transform, axis_angle_to_matrix, make_transform,
                                           rotation_error_deg, translation_error)
 from flat_ros.registration.result import Correspondences
+from flat_ros.registration.section_values import section_values
 
 #: Largest grid side (cells): bounds the FFT's cost whatever the clouds' extent (at 0.5 m cells: +-128 m).
 MAX_GRID_CELLS = 512
@@ -64,19 +65,8 @@ class BevCorrelation:
     def from_section(cls, section: Any) -> "BevCorrelation | None":
         """The settings from the preset's mapping (None or absent: no bird's-eye candidates); unknown or missing
         keys are errors."""
-        if section is None:
-            return None
-        if not isinstance(section, dict) or set(section) != {"cell", "yaw_step_deg", "candidates"}:
-            raise ValueError(f"{NAME} must be null or a mapping of cell, yaw_step_deg and candidates, got {section!r}")
-        count = section["candidates"]
-        if isinstance(count, bool) or not isinstance(count, (int, float)) or not float(count).is_integer():
-            raise ValueError(f"{NAME}.candidates must be an integer, got {count!r}")
-        try:
-            return cls(float(section["cell"]), float(section["yaw_step_deg"]), int(count))
-        except (TypeError, ValueError) as error:
-            if str(error).startswith(NAME):
-                raise
-            raise ValueError(f"{NAME}: cell and yaw_step_deg must be numbers ({error})") from None
+        values = section_values(section, NAME, ("cell", "yaw_step_deg"), ("candidates",))
+        return None if values is None else cls(**values)
 
     def candidates_of(self, source: np.ndarray, target: np.ndarray) -> list["BevCandidate"]:
         """:func:`bev_candidates` of two clouds with these settings."""
@@ -99,13 +89,20 @@ def _grid_side(source: np.ndarray, target: np.ndarray, cell: float) -> int:
     return min(side, MAX_GRID_CELLS)
 
 
-def occupancy(xy: np.ndarray, cell: float, side: int) -> np.ndarray:
-    """A (side, side) grid centred on the origin: 1 in every cell holding a point of ``xy`` (n, 2), else 0."""
-    index = np.floor(xy / cell).astype(np.int64) + side // 2
+def occupancy(points: np.ndarray, cell: float, side: int) -> np.ndarray:
+    """A grid of ``side`` cells along each axis of ``points`` (n, d), centred on the origin: 1 in every cell holding
+    a point, else 0 (points outside are left out)."""
+    index = np.floor(points / cell).astype(np.int64) + side // 2
     inside = ((index >= 0) & (index < side)).all(axis=1)
-    flat = np.zeros(side * side, dtype=np.float32)
-    flat[index[inside, 0] * side + index[inside, 1]] = 1.0
-    return flat.reshape(side, side)
+    grid = np.zeros((side,) * points.shape[1], dtype=np.float32)
+    grid[tuple(index[inside].T)] = 1.0
+    return grid
+
+
+def circular_shift(index: np.ndarray, side: int, cell: float) -> np.ndarray:
+    """The shift (m) that cell ``index`` of a circular correlation over ``side`` cells stands for: indices past
+    half the side are negative shifts."""
+    return ((np.asarray(index) + side // 2) % side - side // 2) * cell
 
 
 def _peaks(correlation: np.ndarray, count: int) -> list[tuple[int, int, float]]:
@@ -151,8 +148,7 @@ def bev_candidates(source: np.ndarray, target: np.ndarray, cell: float, yaw_step
         correlation = np.fft.irfft2(target_spectrum * np.conj(np.fft.rfft2(source_grid)), s=(side, side))
         for i, j, value in _peaks(correlation, PEAKS_PER_YAW):
             T = turn.copy()
-            T[:2, 3] = (np.array([i, j]) + side // 2) % side - side // 2
-            T[:2, 3] *= cell
+            T[:2, 3] = circular_shift(np.array([i, j]), side, cell)
             found.append(BevCandidate(T, value / occupied))
     found.sort(key=lambda candidate: -candidate.score)
     kept: list[BevCandidate] = []

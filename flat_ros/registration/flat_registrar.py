@@ -24,10 +24,13 @@ from flat_ros.registration.calibration import (Evidence, checked_min_p_correct, 
                                                load_for_weights, success_protocol, tolerance_moves)
 from flat_ros.registration.estimation import estimate_transform, sequential_estimates
 from flat_ros.registration.factory import build_registrar
-from flat_ros.registration.heading_search import (Deadline, FitScorer, HeadingSearch, SearchProgress,
-                                                  checked_time_budget, rotated_pyramid, time_budget_from_config,
-                                                  yaw_rotation)
+from flat_ros.geometry.transforms import rotation_error_deg
+from flat_ros.registration.heading_search import (ROOM_AXIS_VIEW_MIN_TURN_DEG, Deadline, FitScorer, HeadingSearch,
+                                                  SearchProgress, checked_time_budget, rotated_pyramid,
+                                                  time_budget_from_config, yaw_rotation)
 from flat_ros.registration.refine import refine, refinement_max_points, verification_settings
+from flat_ros.registration.room_axes import KEY as ROOM_AXES_KEY
+from flat_ros.registration.room_axes import AxisCandidate
 from flat_ros.registration.result import COVARIANCE_CAP, Correspondences, RefinementInfo, RegistrationResult
 from flat_ros.registration.validation import InvalidCloudError, clean_cloud, degeneracy
 from flat_ros.utils.concurrency import PairRunner, intra_op_threads, usable_cores
@@ -118,8 +121,8 @@ class _Hypothesis:
     heading_deg: float
     index: int
     scale: float
-    #: Who proposed the transform: "flat" (the network's matches), the bird's-eye correlation or a classical
-    #: registration (by its name).
+    #: Who proposed the transform: "flat" (the network's matches), the bird's-eye correlation, the room axes (their
+    #: poses, and the network's view of the source turned by one) or a classical registration (by its name).
     proposer: str = "flat"
 
 
@@ -240,14 +243,16 @@ class FlatRegistrar:
         return result
 
     def _matches(self, pyr_src: Pyramid, pyr_tgt: Pyramid, timer: StageTimer, heading_deg: float = 0.0,
-                 scale: float = 1.0, target_encoding: list[torch.Tensor] | None = None) -> _Matches:
+                 scale: float = 1.0, target_encoding: list[torch.Tensor] | None = None,
+                 rotation: np.ndarray | None = None) -> _Matches:
         """The network's correspondences and their patch indices, the source seen turned by ``heading_deg`` about
-        z, of pyramids scaled by ``scale``; the matches mapped back into the frames and units as given.
-        ``target_encoding``: the target's encoder stages from an earlier pass on ``pyr_tgt`` (not recomputed)."""
+        z (or by the 3x3 ``rotation``), of pyramids scaled by ``scale``; the matches mapped back into the frames and
+        units as given. ``target_encoding``: the target's encoder stages from an earlier pass on ``pyr_tgt`` (not
+        recomputed)."""
         source_pyramid = pyr_src
-        rotation = None
         if heading_deg:
             rotation = yaw_rotation(heading_deg)
+        if rotation is not None:
             source_pyramid = rotated_pyramid(pyr_src, rotation)
         with torch.inference_mode(), intra_op_threads(1 if self.runner.parallel else None):
             output = self.model(source_pyramid, pyr_tgt, timer=timer, runner=self.runner,
@@ -315,7 +320,8 @@ class FlatRegistrar:
         classical registration's answer (with its own matches as the correspondences; both first, because they do
         not depend on the network and a first estimate that spends most of the budget must not leave them out),
         the further RANSAC hypotheses of the first estimate's matches, then up to ``hypotheses`` of each other
-        view's (turned source, scaled clouds); no further network pass or RANSAC once ``deadline`` has passed
+        view's (the source turned by room-axis rotations, turned about z, scaled clouds); no further network pass or
+        RANSAC once ``deadline`` has passed
         (``progress`` says so). The target's encoding at each scale is computed once and shared by every turn of
         the source. None starts from the initial guess: the first
         estimate already did when its learned estimate failed. A scale whose clouds cannot be prepared (too many
@@ -349,6 +355,9 @@ class FlatRegistrar:
                 further = sequential_estimates(first.corr, first.patch, cfg, count - 1, [first.T_learned], self.seed)
             for k, estimate in enumerate(further, start=1):
                 yield _Hypothesis(first_matches, estimate, 0.0, k, 1.0)
+        if self.heading_search.room_axes is not None:
+            yield from self._room_axis_hypotheses(first, first_matches, pyr_src, pyr_tgt, scorer, timer, deadline,
+                                                  progress)
         pyramids = {1.0: (pyr_src, pyr_tgt)}
         encodings = {1.0: first_matches.target_encoding}
         for scale, angle in self.heading_search.views():
@@ -389,6 +398,40 @@ class FlatRegistrar:
                 hypothesis = self._proposed(T, support(source, scorer.tree, T, settings.cell), first_matches, BEV_KEY)
             yield hypothesis
 
+    def _room_axis_hypotheses(self, first: _Estimate, first_matches: _Matches, pyr_src: Pyramid, pyr_tgt: Pyramid,
+                              scorer: FitScorer, timer: StageTimer, deadline: Deadline,
+                              progress: SearchProgress) -> Iterator[_Hypothesis]:
+        """The RANSAC hypotheses of the network's views of the source turned by the best room-axis rotations
+        (:mod:`flat_ros.registration.room_axes`, over the points the fit counts), sharing the first pass's target
+        encoding. No view starts once ``deadline`` has passed; one that has run is estimated and weighed even
+        past it (it is paid for, as the classical answer is)."""
+        if deadline.spent():
+            progress.stopped_by_budget = True
+            return
+        with timer.stage(ROOM_AXES_KEY):
+            candidates = self.heading_search.room_axes.candidates_of(
+                scorer.source, np.asarray(scorer.tree.data),
+                NORMAL_RADIUS_VOXELS * float(self.cfg["preprocessing"]["voxel_size"]))
+        for turn in self._room_axis_turns(first, candidates):
+            if deadline.spent():
+                progress.stopped_by_budget = True
+                return
+            matches = self._matches(pyr_src, pyr_tgt, timer, target_encoding=first_matches.target_encoding,
+                                    rotation=turn)
+            progress.views_run += 1
+            with timer.stage("estimation"):
+                estimates = sequential_estimates(matches.corr, matches.patch, self.cfg["estimation"],
+                                                 self.heading_search.hypotheses, seed=self.seed)
+            for k, estimate in enumerate(estimates):
+                yield _Hypothesis(matches, estimate, 0.0, k, 1.0, ROOM_AXES_KEY)
+
+    def _room_axis_turns(self, first: _Estimate, candidates: list[AxisCandidate]) -> list[np.ndarray]:
+        """The rotations of the ``room_axes.views`` best room-axis candidates to show the network, best first, but
+        for those within ROOM_AXIS_VIEW_MIN_TURN_DEG of the first estimate's rotation (the network saw them)."""
+        best = [candidate.T_target_source[:3, :3] for candidate in candidates[:self.heading_search.room_axis_views]]
+        return [R for R in best
+                if first.failure or rotation_error_deg(R, first.T_final[:3, :3]) > ROOM_AXIS_VIEW_MIN_TURN_DEG]
+
     def _proposed(self, T: np.ndarray, corr: Correspondences, first_matches: _Matches,
                   proposer: str) -> _Hypothesis:
         """A transform proposed outside the network, as a hypothesis resting on its own matches (their consensus
@@ -422,7 +465,7 @@ class FlatRegistrar:
         the default gate accepts. The third value lists the final transforms of every answer weighed
         (the first estimate's included), from which the calibration's runner-up is drawn."""
         search = self.heading_search
-        progress = SearchProgress(views_total=1 + len(search.views()), views_run=1)
+        progress = SearchProgress(views_total=1 + search.room_axis_views + len(search.views()), views_run=1)
         with timer.stage("heading_search"):
             first_fit = None if first.failure else scorer.fit(first.T_final, search.fit_radius)
         reach = (float(self.cfg["refinement"]["max_correspondence_distance"]) if self.refine_method != "none"
@@ -430,10 +473,12 @@ class FlatRegistrar:
         best, best_fit = None, -1.0
         notes: list[str] = []
         answers = [] if first.failure else [first.T_final]
+        paid_for = {ROOM_AXES_KEY} | ({self.classical.name} if self.classical is not None else set())
         for hypothesis in self._hypotheses(first, first_matches, src, tgt, pyr_src, pyr_tgt, scorer, timer, notes,
                                            deadline, progress):
-            # the classical answer is paid for once computed: it is refined and scored even past the budget
-            if deadline.spent() and (self.classical is None or hypothesis.proposer != self.classical.name):
+            # the classical answer and a room-axis view are paid for once computed: refined and scored even past
+            # the budget
+            if deadline.spent() and hypothesis.proposer not in paid_for:
                 progress.stopped_by_budget = True
                 break
             to_beat = max(best_fit, -1.0 if first_fit is None else first_fit + search.min_fit_gain)
@@ -464,7 +509,10 @@ class FlatRegistrar:
             first.warnings += notes
             return first, progress, answers
         straight = "failed" if first_fit is None else (f"confidence {first.confidence:.4f}, fit {first_fit:.3f}")
-        if best.proposer != "flat":
+        if best.proposer == ROOM_AXES_KEY:
+            which = (f"RANSAC hypothesis {best.hypothesis + 1} with the source turned to lay its room axes onto the "
+                     "target's")
+        elif best.proposer != "flat":
             which = f"the {best.proposer} estimate, refined,"
         else:
             which = (f"RANSAC hypothesis {best.hypothesis + 1} with the source turned {best.heading_deg:g} deg about z"

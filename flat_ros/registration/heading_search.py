@@ -13,10 +13,14 @@ trusted pairs: with a calibration (:mod:`flat_ros.registration.calibration`) it 
 failed or the default gate (``min_p_correct``) rejects it, and it ends at the first candidate that wins and is
 accepted; without one, when the confidence is below ``heading_search.below_confidence`` (0.03). It weighs, in
 this order, the bird's-eye candidates (``bev_correlation``, the outdoor presets: the source's plan slid over the
-target's at every yaw, :mod:`flat_ros.registration.bev_correlation`; about 0.2 s and an ICP each), the answer of
+target's at every yaw, :mod:`flat_ros.registration.bev_correlation`; about 0.2 s and an ICP each) or the room-axis
+candidates (``room_axes``, the indoor presets: rotations laying one fragment's dominant surface directions onto the
+other's, :mod:`flat_ros.registration.room_axes`; about 0.2 s and an ICP each), the answer of
 a classical global registration (``classical``: KISS-Matcher in the shipped presets, rotation invariant and about
 0.3 s a real scan pair), both first because they do not depend on the network and a first estimate that spends
-most of the budget must not leave them out, then the further RANSAC hypotheses of the first matches, then each of
+most of the budget must not leave them out, then the further RANSAC hypotheses of the first matches, then the
+network's view of the source turned by the best room-axis rotation (``room_axes.views``; skipped when that rotation
+is within ``ROOM_AXIS_VIEW_MIN_TURN_DEG`` of the first estimate's: the network has seen that view), then each of
 ``angles_deg`` at each scale,
 and keeps the candidate that fits best, if its fit beats the first one's by ``min_fit_gain``. The outdoor presets
 try 90, 180 and 270 degrees (180 for loops closed driving the other way: the first 48 pairs of the KITTI-protocol
@@ -56,6 +60,8 @@ from scipy.spatial import cKDTree
 from flat_ros.geometry.pyramid import Pyramid
 from flat_ros.registration.bev_correlation import KEY as BEV_KEY
 from flat_ros.registration.bev_correlation import BevCorrelation
+from flat_ros.registration.room_axes import KEY as ROOM_AXES_KEY
+from flat_ros.registration.room_axes import RoomAxes
 from flat_ros.geometry.transforms import apply_transform
 
 SECTION = "heading_search"
@@ -63,6 +69,9 @@ SECTION = "heading_search"
 BUDGET_KEY = "time_budget_s"
 #: Most RANSAC hypotheses per heading (each costs a RANSAC and an ICP).
 MAX_HYPOTHESES = 10
+#: A room-axis rotation within this angle of the first estimate's is not shown to the network again (degrees): the
+#: network saw the pair from about there already, and is trained to about 50 degrees.
+ROOM_AXIS_VIEW_MIN_TURN_DEG = 30.0
 #: Classical global registrations the search may weigh as one more candidate (None: none).
 CLASSICAL = (None, "kiss_matcher")
 #: Input scales allowed: beyond them the network would see a grid far from any it is trained on (the outdoor
@@ -90,6 +99,7 @@ class HeadingSearch:
     classical: str | None = None
     steep_surfaces: bool = False
     bev: BevCorrelation | None = None
+    room_axes: RoomAxes | None = None
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.below_confidence <= 1.0:
@@ -103,10 +113,12 @@ class HeadingSearch:
         if self.classical not in CLASSICAL:
             raise ValueError(f"{SECTION}.classical must be one of {[c for c in CLASSICAL if c]} or null, got "
                              f"{self.classical!r}")
-        if self.below_confidence > 0.0 and not (self.angles_deg or self.scales or self.classical or self.bev):
+        if self.below_confidence > 0.0 and not (self.angles_deg or self.scales or self.classical or self.bev
+                                                or self.room_axes):
             raise ValueError(f"{SECTION}.below_confidence is {self.below_confidence} but angles_deg and scales are "
-                             f"empty and classical and {BEV_KEY} are null: give the turns or scales to try (outdoor "
-                             "presets: angles_deg [90, 180, 270], scales [1.15]) or set below_confidence to 0")
+                             f"empty and classical, {BEV_KEY} and {ROOM_AXES_KEY} are null: give the turns or scales "
+                             "to try (outdoor presets: angles_deg [90, 180, 270], scales [1.15]) or set "
+                             "below_confidence to 0")
         if not 0.0 <= self.min_fit_gain < 1.0:
             raise ValueError(f"{SECTION}.min_fit_gain must be in [0, 1), got {self.min_fit_gain}")
         if not 1 <= self.hypotheses <= MAX_HYPOTHESES:
@@ -121,7 +133,7 @@ class HeadingSearch:
         if not isinstance(section, dict):
             raise ValueError(f"{SECTION} must be a mapping, got {type(section).__name__}")
         known = {"below_confidence", "angles_deg", "min_fit_gain", "fit_radius", "hypotheses", "scales", "classical",
-                 "steep_surfaces", BEV_KEY}
+                 "steep_surfaces", BEV_KEY, ROOM_AXES_KEY}
         unknown = sorted(set(section) - known)
         if unknown:
             raise ValueError(f"{SECTION}: unknown keys {unknown} (known: {sorted(known)})")
@@ -141,7 +153,8 @@ class HeadingSearch:
                        fit_radius=float(section.get("fit_radius", 1.0)),
                        hypotheses=_integer(section.get("hypotheses", 1), "hypotheses"),
                        classical=section.get("classical"), steep_surfaces=steep,
-                       bev=BevCorrelation.from_section(section.get(BEV_KEY)))
+                       bev=BevCorrelation.from_section(section.get(BEV_KEY)),
+                       room_axes=RoomAxes.from_section(section.get(ROOM_AXES_KEY)))
         except (TypeError, ValueError) as error:
             if str(error).startswith(SECTION):
                 raise
@@ -155,6 +168,11 @@ class HeadingSearch:
     def wanted(self, confidence: float | None) -> bool:
         """Whether an estimate of this confidence (None: the estimate failed) triggers the search."""
         return self.enabled and (confidence is None or confidence < self.below_confidence)
+
+    @property
+    def room_axis_views(self) -> int:
+        """How many network views of the source turned by room-axis rotations the search may run."""
+        return 0 if self.room_axes is None else self.room_axes.views
 
     def views(self) -> list[tuple[float, float]]:
         """The (input scale, heading in degrees) pairs the network is run at besides the first, (1, 0): the turns
@@ -248,7 +266,8 @@ class SearchProgress:
     stopped_by_budget: bool = False
     stopped_when_trusted: bool = False
     #: The answer kept: "first" (the first estimate), "network" (another hypothesis or view of the network's),
-    #: "bev_correlation" (a bird's-eye candidate) or the classical registration's name.
+    #: "bev_correlation" (a bird's-eye candidate), "room_axes" (a room-axis pose, or the network's view of the
+    #: source turned by one) or the classical registration's name.
     chosen: str = "first"
 
     def as_dict(self) -> dict[str, int | bool | str]:
