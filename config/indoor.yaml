@@ -86,15 +86,14 @@ loss:
   negative_margin: 1.4             # Delta_n
   log_scale: 24.0                  # initial circle-loss scale omega (learned, >= 1)
   overlap_weight: 1.0              # weight of the overlap-score BCE (our addition; the paper is silent)
-heading_search:                    # no turns about z (RGB-D fragments share no up axis); room axes instead
+heading_search:                    # no turns about z: RGB-D fragments share no up axis to turn about
   below_confidence: 0.03           # search when the gate rejects the first estimate (no calibration: below this confidence)
   classical: kiss_matcher          # rotation invariant: a camera held any way still gets a candidate
   fit_radius: 0.025                # fit: share of source points this close to the target (m; half the voxel)
   min_fit_gain: 0.01               # the candidate replaces the estimate only if its fit is higher by this much
   hypotheses: 1                    # no further RANSAC hypotheses
-  room_axes:                       # views: the source turned so its dominant surface directions lie on the target's
-    cell: 0.1                      # finest cell of the 3-D occupancy correlation that ranks the 24 rotations (m)
-    views: 1                       # best rotations shown to the network (after KISS-Matcher; weighed even past the budget)
+  room_axes: null                  # opt-in: {cell: 0.1, views: 1} shows the network the source turned so that its dominant
+                                   # surface directions lie on the target's (model card: more turned real pairs, slower)
 baselines:                         # classical methods of --method and --baselines (flat-ros benchmark)
   fpfh_ransac:
     voxel_size: 0.05

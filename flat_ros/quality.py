@@ -76,7 +76,7 @@ class QualityReport:
     min_p_correct: float = 0.0        # the gate it was held to (0: none)
     source_heading_deg: float = 0.0   # the heading search's turn of the source (0: the estimate at its own heading)
     input_scale: float = 1.0          # the heading search's scale of both clouds (1: as given)
-    answer_from: str = "first"        # the answer kept: first, a network view, a bird's-eye or the classical candidate
+    answer_from: str = "first"        # the answer kept: first, a network view, a bird's-eye, room-axis or classical one
 
     def as_dict(self) -> dict[str, object]:
         """Plain values, for diagnostics and JSON."""

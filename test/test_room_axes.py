@@ -17,6 +17,8 @@ pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 #: The indoor preset's normal radius (2.5 voxels of 5 cm).
 NORMAL_RADIUS = 0.125
+#: The opt-in settings the preset's comment gives.
+ROOM_AXES = {"cell": 0.1, "views": 1}
 
 
 def plane(rng: np.random.Generator, origin, u, v, count: int) -> np.ndarray:
@@ -96,10 +98,11 @@ def test_bad_settings_name_the_key(section, message):
     assert str(error.value).startswith("heading_search.room_axes")
 
 
-def test_the_indoor_preset_shows_one_room_axis_view_and_null_turns_it_off():
-    assert FlatRegistrar("indoor").heading_search.room_axes == RoomAxes(cell=0.1, views=1)
-    off = FlatRegistrar("indoor", overrides={"heading_search": {"room_axes": None}})
-    assert off.heading_search.room_axes is None and off.heading_search.room_axis_views == 0
+def test_the_indoor_presets_leave_room_axes_off_and_a_section_turns_them_on():
+    assert FlatRegistrar("indoor").heading_search.room_axes is None
+    assert FlatRegistrar("indoor").heading_search.room_axis_views == 0
+    on = FlatRegistrar("indoor", overrides={"heading_search": {"room_axes": ROOM_AXES}})
+    assert on.heading_search.room_axes == RoomAxes(cell=0.1, views=1) and on.heading_search.room_axis_views == 1
     assert FlatRegistrar("outdoor").heading_search.room_axes is None
 
 
@@ -116,8 +119,8 @@ def test_the_search_registers_a_fragment_turned_by_120_degrees_by_a_room_axis_vi
     source = fragment_pair.source @ R.T
     truth = fragment_pair.T_target_source @ np.linalg.inv(make_transform(R, np.zeros(3)))
     alone = FlatRegistrar("indoor", overrides={"heading_search": {"below_confidence": 0.0}})
-    views_only = FlatRegistrar("indoor", overrides={"heading_search": {"classical": None}}, time_budget_s=None,
-                               use_calibration=False)
+    views_only = FlatRegistrar("indoor", overrides={"heading_search": {"classical": None, "room_axes": ROOM_AXES}},
+                               time_budget_s=None, use_calibration=False)
     first = alone.register(source, fragment_pair.target)
     result = views_only.register(source, fragment_pair.target)
     assert registration_rmse(first.T_target_source, truth, source) > 0.2
@@ -131,8 +134,8 @@ def test_the_search_registers_a_fragment_turned_by_120_degrees_by_a_room_axis_vi
 def test_no_view_is_run_when_the_best_rotation_is_the_network_s_own(fragment_pair):
     """The gate rejects every answer (min_p_correct 1): the search runs on the pair as given, which the network
     registers, and shows the network no turned view, since the room axes agree with its rotation."""
-    registrar = FlatRegistrar("indoor", overrides={"heading_search": {"classical": None}, "min_p_correct": 1.0},
-                              time_budget_s=None)
+    registrar = FlatRegistrar("indoor", overrides={"heading_search": {"classical": None, "room_axes": ROOM_AXES},
+                                                   "min_p_correct": 1.0}, time_budget_s=None)
     result = registrar.register(fragment_pair.source, fragment_pair.target)
     assert registration_rmse(result.T_target_source, fragment_pair.T_target_source, fragment_pair.source) < 0.2
     assert not result.accepted and result.timings["room_axes"] > 0.0

@@ -12,7 +12,8 @@
 # same protocol, seeds 1 400 000+: scored only after the heading search's settings were fixed) and "wide"
 # (10-60 m apart, overlap 10-90 %, 24 pairs, seeds 1 200 000+, much harder than KITTI).
 # indoor sets: "match" (overlap 30-90 %, 96 pairs, seeds 1 000 000+) and "lomatch" (10-30 %, 96 pairs, seeds
-# 1 100 000+). The sets the targets are read on hold 96 pairs, so that one failure moves the recall by 1 %.
+# 1 100 000+). Indoors also the rotation benchmark (`--rotations`: each source turned by random rotations,
+# recall by rotation angle): the real pairs with 4 rotations each, the first 48 "match" pairs with 1. The sets the targets are read on hold 96 pairs, so that one failure moves the recall by 1 %.
 # REFINE (preset | none | kiss_icp | open3d, default preset: the preset's refinement.method) is FLAT's ICP
 # refinement (`flat-ros benchmark --refine`).
 # Writes OUT_DIR/SET.md (the summary) and OUT_DIR/SET.json (one object per pair and method); the sets are cached
@@ -88,3 +89,14 @@ for set in "${sets[@]}"; do
     echo "== $set ($out/$set.md)"
     grep -E '^\| (flat|fpfh_ransac|kiss_matcher|icp) \|' "$out/$set.md" | head -4
 done
+
+if [ "$preset" = indoor ]; then   # rotation robustness: sources turned by random rotations (recall by angle)
+    rotated=("match 1 --limit 48")
+    [ -d "$out/sets/real" ] && rotated=("real 4" "${rotated[@]}")
+    for spec in "${rotated[@]}"; do
+        read -r set count limit <<< "$spec"
+        "$cli" benchmark "$out/sets/$set" --preset "$preset" --weights "$weights" "${refine_args[@]}" --baselines \
+            --rotations "$count" $limit --out "$out/${set}_rotated.json" > "$out/${set}_rotated.md"
+        echo "== $set, $count random rotations per pair ($out/${set}_rotated.md)"
+    done
+fi
