@@ -16,6 +16,7 @@ from flat_ros.config import config_value, load_config, resolve_weights
 from flat_ros.geometry.preprocess import cap_points, preprocess_cloud
 from flat_ros.geometry.pyramid import Pyramid, build_pyramid
 from flat_ros.geometry.surfaces import NORMAL_RADIUS_VOXELS, steep_surface_points
+from flat_ros.geometry.transforms import rotation_error_deg
 from flat_ros.model.checkpoint import load_weights
 from flat_ros.model.flat import FLAT
 from flat_ros.registration.bev_correlation import KEY as BEV_KEY
@@ -24,7 +25,6 @@ from flat_ros.registration.calibration import (Evidence, checked_min_p_correct, 
                                                load_for_weights, success_protocol, tolerance_moves)
 from flat_ros.registration.estimation import estimate_transform, sequential_estimates
 from flat_ros.registration.factory import build_registrar
-from flat_ros.geometry.transforms import rotation_error_deg
 from flat_ros.registration.heading_search import (ROOM_AXIS_VIEW_MIN_TURN_DEG, Deadline, FitScorer, HeadingSearch,
                                                   SearchProgress, checked_time_budget, rotated_pyramid,
                                                   time_budget_from_config, yaw_rotation)
@@ -121,8 +121,8 @@ class _Hypothesis:
     heading_deg: float
     index: int
     scale: float
-    #: Who proposed the transform: "flat" (the network's matches), the bird's-eye correlation, the room axes (their
-    #: poses, and the network's view of the source turned by one) or a classical registration (by its name).
+    #: Who proposed the transform: "flat" (the network's matches), the bird's-eye correlation, the room axes (the
+    #: network's view of the source turned by one of their rotations) or a classical registration (by its name).
     proposer: str = "flat"
 
 

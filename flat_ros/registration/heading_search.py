@@ -1,6 +1,7 @@
 """Heading search: when the learned estimate is doubtful, weigh other candidates - poses from the two scans' plans
 seen from above, a classical global registration's answer, further RANSAC hypotheses of the network's matches, the
-source presented to the network turned about its z axis and both clouds presented at other scales - and keep the
+source presented to the network turned onto the target's room axes or about its z axis, and both clouds presented
+at other scales - and keep the
 one whose registration fits the clouds best.
 
 Why: the outdoor network is trained as the paper trains on KITTI, with no rotation augmentation, so its KPConv
@@ -13,15 +14,14 @@ trusted pairs: with a calibration (:mod:`flat_ros.registration.calibration`) it 
 failed or the default gate (``min_p_correct``) rejects it, and it ends at the first candidate that wins and is
 accepted; without one, when the confidence is below ``heading_search.below_confidence`` (0.03). It weighs, in
 this order, the bird's-eye candidates (``bev_correlation``, the outdoor presets: the source's plan slid over the
-target's at every yaw, :mod:`flat_ros.registration.bev_correlation`; about 0.2 s and an ICP each) or the room-axis
-candidates (``room_axes``, the indoor presets: rotations laying one fragment's dominant surface directions onto the
-other's, :mod:`flat_ros.registration.room_axes`; about 0.2 s and an ICP each), the answer of
+target's at every yaw, :mod:`flat_ros.registration.bev_correlation`; about 0.2 s and an ICP each), the answer of
 a classical global registration (``classical``: KISS-Matcher in the shipped presets, rotation invariant and about
 0.3 s a real scan pair), both first because they do not depend on the network and a first estimate that spends
-most of the budget must not leave them out, then the further RANSAC hypotheses of the first matches, then the
-network's view of the source turned by the best room-axis rotation (``room_axes.views``; skipped when that rotation
-is within ``ROOM_AXIS_VIEW_MIN_TURN_DEG`` of the first estimate's: the network has seen that view), then each of
-``angles_deg`` at each scale,
+most of the budget must not leave them out, then the further RANSAC hypotheses of the first matches, then, where a
+preset sets ``room_axes`` (an indoor option, off in the shipped presets), the network's view of the source turned
+by the best rotation laying its dominant surface directions onto the target's (:mod:`flat_ros.registration.room_axes`;
+skipped when that rotation is within ``ROOM_AXIS_VIEW_MIN_TURN_DEG`` of the first estimate's: the network has seen
+that view), then each of ``angles_deg`` at each scale,
 and keeps the candidate that fits best, if its fit beats the first one's by ``min_fit_gain``. The outdoor presets
 try 90, 180 and 270 degrees (180 for loops closed driving the other way: the first 48 pairs of the KITTI-protocol
 test set with the source turned by 180 degrees register none without the search) and 3 hypotheses per heading,

@@ -9,7 +9,9 @@ scored by the best overlap of the two clouds' occupancy grids over every shift (
 outdoor bird's-eye candidates do in the plane: :mod:`flat_ros.registration.bev_correlation`). The heading search
 shows the network the source turned by the best of them, so that the network sees the small rotation it was
 trained on. The correlation's poses are not weighed themselves: on simulated rooms, refined by ICP, they won by fit
-where KISS-Matcher was right, and a room turned by 90 degrees fits about as well as the truth.
+where KISS-Matcher was right, and a room turned by 90 degrees fits about as well as the truth. The view is an option
+of the indoor preset (``heading_search.room_axes``), off by default: the indoor model card says what it gains on
+real turned fragments and what it costs.
 
 The axes are found from normals alone: the direction most normals lie within ``AXIS_TOLERANCE_DEG`` of (either
 sign), then the one most of the normals square to it lie along. A fragment without a dominant direction (a
