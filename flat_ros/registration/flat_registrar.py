@@ -93,6 +93,9 @@ class _Estimate:
     proposer: str = "flat"   # "flat", or the classical registration whose transform was refined (heading search)
     #: The calibration's evidence once computed, with the number of answers weighed when it was (answers only grow).
     evidence_cache: tuple[int, Evidence] | None = None
+    #: The next RANSAC hypothesis of its matches (a rival of the evidence), once computed: it does not change when
+    #: further answers are weighed, so the evidence computed again then does not run RANSAC again.
+    next_hypotheses: list[np.ndarray] | None = None
 
     @classmethod
     def failed(cls, reason: str, heading_deg: float, warnings: list[str] | None = None) -> _Estimate:
@@ -531,18 +534,18 @@ class FlatRegistrar:
                   timer: StageTimer) -> Evidence:
         """The calibration's evidence for an answer (:mod:`flat_ros.registration.calibration`): its fit at half the
         input voxel, the runner-up's among the other answers weighed and the next RANSAC hypothesis of its matches
-        (one more RANSAC, no refinement), and the best fit of the answer moved by the success tolerance, all by the
-        pair's ``scorer`` (its radius: half the input voxel). Computed once per answer and number of answers
-        weighed."""
+        (one more RANSAC, no refinement, run once per answer), and the best fit of the answer moved by the success
+        tolerance, all by the pair's ``scorer`` (its radius: half the input voxel). Computed once per answer and
+        number of answers weighed."""
         if chosen.evidence_cache is not None and chosen.evidence_cache[0] == len(answers):
             return chosen.evidence_cache[1]
         voxel = float(self.cfg["preprocessing"]["voxel_size"])
         with timer.stage("calibration"):
-            rivals = [T for T in answers if distinct(T, chosen.T_final, voxel)]
-            if chosen.inlier_mask.any():
-                rivals += [estimate[0] for estimate in sequential_estimates(
-                    chosen.corr, chosen.patch, self.cfg["estimation"], 1, [chosen.T_learned], self.seed)
-                           if distinct(estimate[0], chosen.T_final, voxel)]
+            if chosen.next_hypotheses is None:
+                further = (sequential_estimates(chosen.corr, chosen.patch, self.cfg["estimation"], 1,
+                                                [chosen.T_learned], self.seed) if chosen.inlier_mask.any() else [])
+                chosen.next_hypotheses = [estimate[0] for estimate in further]
+            rivals = [T for T in answers + chosen.next_hypotheses if distinct(T, chosen.T_final, voxel)]
             fit = scorer.fit(chosen.T_final)
             runner_up = max((scorer.fit(T) for T in rivals), default=0.0)
             slid = max(scorer.fit(move @ chosen.T_final) for move in self.tolerance_moves)
