@@ -45,7 +45,7 @@ coarse_matching:
   sinkhorn_iterations: 100
   tau_c: 0.15                      # keep MNN pairs with score >= tau_c
   max_correspondences: 256         # cap on coarse pairs (highest scores)
-  min_correspondences: 3           # fall back to top-k when fewer pass tau_c
+  min_correspondences: 128         # at least this many best pairs: on real scans few pass tau_c (model card)
   temperature_init: 0.1            # scores = -C / temperature (learnable, > 0)
   dustbin_init: -5.0               # initial dustbin score (learnable); break-even cost 0.5 at T = 0.1
   overlap_head: true               # superpoint overlap scores mu concatenated before the decoder (Sec. 3.3)

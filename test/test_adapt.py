@@ -112,7 +112,7 @@ def test_adapt_end_to_end_from_a_scan_directory_and_a_bag(tmp_path, capsys):
     held = json.loads((out / "pairs" / "val" / "pairs.json").read_text())
     train_scans = {(p["sequence"], p[k]) for p in listed for k in ("source_index", "target_index")}
     assert not train_scans & {(p["sequence"], p[k]) for p in held for k in ("source_index", "target_index")}
-    assert report["training"]["steps"] == 2 and report["training"]["augmentation"]["augment_yaw_deg"] == 180
+    assert report["training"]["steps"] == 2 and report["training"]["augmentation"]["augment_yaw_deg"] == 0
     markdown = (out / "report.md").read_text()
     assert "FLAT before" in markdown and "FLAT after" in markdown and "FPFH + RANSAC" in markdown
     assert "FLAT after, network alone (search off)" in markdown

@@ -6,8 +6,9 @@ than ``holdout_radius_m`` from every training scan, so no held-back place was tr
 from each part by ``flat_ros.data.mining`` (pose-composed pseudo ground truth, refined and checked by ICP). The
 network is fine-tuned from the preset's weights by the ordinary ``Trainer`` (progress bar, checkpoints, resume,
 CPU / GPU / torchrun) on the mined pairs mixed with simulator pairs (``sim_ratio``) under the training recipe's
-augmentation (outdoor: any yaw and a few degrees of tilt; indoor: any rotation). The held-back pairs are scored
-by ``flat_ros.evaluation.benchmark`` with the starting weights, with the new weights and with FPFH + RANSAC.
+augmentation (outdoor: the recipe's yaw and tilt, none in the CPU default; indoor: any rotation). The held-back
+pairs are scored by ``flat_ros.evaluation.benchmark`` with the starting weights, with the new weights and with
+FPFH + RANSAC.
 
 Layout of ``out``: ``pairs/train`` and ``pairs/val`` (pairs format), ``data.json`` (the mining account),
 ``training/`` (the trainer's run: checkpoints, metrics, ``last_state.pt`` for resume), ``weights.safetensors``,
@@ -35,7 +36,7 @@ from flat_ros.registration.factory import build_registrar
 DATA_FILE = "data.json"
 WEIGHTS_FILE = "weights.safetensors"
 #: The training recipe an adaptation starts from, by the kind of the preset.
-RECIPES = {"outdoor": "train_outdoor_yaw", "indoor": "train_indoor_finetune"}
+RECIPES = {"outdoor": "train_outdoor_real_gentle", "indoor": "train_indoor_finetune"}
 #: The report's summaries of the held-back pairs (report.json keys) and their rows in report.md.
 SUMMARIES = {"before": "FLAT before", "after": "FLAT after",
              "before_network": "FLAT before, network alone (search off)",
