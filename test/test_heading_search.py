@@ -132,8 +132,9 @@ def test_fit_counts_the_source_laid_onto_the_target():
 
 @pytest.fixture(scope="module")
 def turn_pair():
-    """Scans 10-15 m apart across a 63-degree turn (the outdoor selection set's pair 600 002)."""
-    return simulate_pair("outdoor", 600002, (0.1, 0.95), separation_range_m=(10, 15))
+    """Scans 10-15 m apart (the outdoor selection set's pair 600 001), the source turned by 90 degrees about z: a
+    loop closed the other way round."""
+    return turned_about_z(simulate_pair("outdoor", 600001, (0.1, 0.95), separation_range_m=(10, 15)), 90.0)
 
 
 def test_a_pair_across_a_turn_is_registered_by_the_search(turn_pair):
@@ -268,15 +269,16 @@ def test_the_node_publishes_a_reversed_loop_closure_with_its_turn(harness_factor
 
 
 def test_a_slide_along_a_street_is_corrected_by_a_further_hypothesis():
-    """Test pair 1 300 056: the best RANSAC consensus slides the scan 6.7 m along the street; the next hypothesis of
-    the same matches is the truth, and it lays more of the source onto the target."""
+    """Test pair 1 300 056: the best RANSAC consensus slides the scan 6.7 m along the street; a further hypothesis
+    (of the finer view's matches) is the truth, and it lays more of the source onto the target."""
     pair = simulate_pair("outdoor", 1300056, (0.1, 0.95), separation_range_m=(10, 15))
     one = network_search({"heading_search": {"hypotheses": 1, "scales": []}}).register(pair.source, pair.target)
     three = network_search().register(pair.source, pair.target)
     assert not registered(pair, one)
     assert registered(pair, three), three.warnings
     assert three.source_heading_deg == 0.0
-    assert any("RANSAC hypothesis 2 with the source at its own heading" in w for w in three.warnings)
+    assert any(w.startswith("heading search: RANSAC hypothesis") and "hypothesis 1 " not in w
+               and "source at its own heading" in w for w in three.warnings)
 
 
 def test_a_corner_is_registered_by_the_finer_view():
