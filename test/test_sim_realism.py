@@ -31,10 +31,12 @@ def _digest(*arrays: np.ndarray) -> str:
     return digest.hexdigest()[:16]
 
 
+# Digests under the numpy and scipy of requirements.txt (their random streams and float results may change between
+# releases; a new pin means new digests, and new synthetic test sets).
 @pytest.mark.parametrize("seed, options, expected", [
-    (3, {}, "ce9d571fc79d83d9"),
-    (200000, {}, "0450f04d517e1cbd"),
-    (1000001, {"separation_range_m": (10.0, 60.0)}, "c68c87659d54cc81"),
+    (3, {}, "93d0716725c323a4"),
+    (200000, {}, "4081679697191e21"),
+    (1000001, {"separation_range_m": (10.0, 60.0)}, "f2d53fb54738606e"),
 ])
 def test_default_pairs_are_byte_identical_to_the_simulator_without_realism(seed, options, expected):
     pair = simulate_pair("outdoor", seed, **options)
@@ -44,7 +46,7 @@ def test_default_pairs_are_byte_identical_to_the_simulator_without_realism(seed,
 
 def test_default_drive_is_byte_identical():
     drive = simulate_drive(5, 3)
-    assert _digest(*drive.scans, *drive.poses) == "4af5a76c016085c4"
+    assert _digest(*drive.scans, *drive.poses) == "214cf43434728108"
 
 
 @pytest.fixture(scope="module")
