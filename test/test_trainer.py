@@ -262,6 +262,8 @@ def test_paper_recipes_build_a_trainer(recipe: str, preset: str, tmp_path: Path)
 @pytest.mark.parametrize("recipe, first_run", [("train_indoor_finetune.yaml", "train_indoor.yaml"),
                                                ("train_indoor_rotation.yaml", "train_indoor_finetune.yaml"),
                                                ("train_indoor_rotation_90.yaml", "train_indoor_rotation.yaml"),
+                                               ("train_indoor_rotation_135.yaml", "train_indoor_rotation_90.yaml"),
+                                               ("train_indoor_rotation_180.yaml", "train_indoor_rotation_135.yaml"),
                                                ("train_outdoor_kitti.yaml", "train_outdoor.yaml")])
 def test_fine_tuning_recipes_draw_pairs_the_first_run_never_saw(recipe: str, first_run: str, tmp_path: Path) -> None:
     """A fine-tuning recipe builds its trainer for the same preset, and its training seeds lie clear of those of the
