@@ -14,7 +14,7 @@ data:
   data_dir: null
   num_workers: 1
   augment: true
-  augment_max_rotation_deg: 180  # the last stage of the curriculum towards the paper's 180
+  augment_max_rotation_deg: 180  # the paper's full range, the last stage of the curriculum
 optim:
   lr: 5.0e-5                     # below the fine-tune's 7.5e-5: keep what the network knows
   weight_decay: 1.0e-6
