@@ -15,7 +15,7 @@ from typing import Sequence
 
 from flat_ros.data.mining import FitChecks
 from flat_ros.data.sequences import parse_index_ranges
-from flat_ros.training.adaptation import SUMMARIES, AdaptSettings, SourceSpec, adapt
+from flat_ros.training.adaptation import RECIPES, SUMMARIES, AdaptSettings, SourceSpec, adapt
 
 NAME = "adapt"
 HELP = ("fine-tune FLAT on your own recordings (bags or scan directories): mined pairs, before/after report, "
@@ -63,8 +63,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="share of simulator pairs in the training stream, so the model does not forget")
     parser.add_argument("--lr", type=float, default=None, help="learning rate (default: the recipe's)")
     parser.add_argument("--train-config", default=None,
-                        help="training recipe (default: config/train_outdoor_real_gentle.yaml or "
-                             "train_indoor_finetune.yaml)")
+                        help="training recipe (default, by the preset's kind: "
+                             + ", ".join(f"{kind} config/{name}.yaml" for kind, name in RECIPES.items()) + ")")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
     parser.add_argument("--num-workers", type=int, default=defaults.num_workers, help="data loader workers")
     parser.add_argument("--seed", type=int, default=defaults.seed, help="seed of pair drawing and training")
