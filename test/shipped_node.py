@@ -18,12 +18,13 @@ import numpy as np
 
 NAMESPACE = "/real_size"
 BASE = f"{NAMESPACE}/flat_registration_node"
-#: Best effort loses whole clouds when a 12 MB burst overflows the receive buffer (this VM caps it at 4 MiB), so a
-#: pair is published again until both clouds arrive; observed: 1-12 attempts for 12 MB clouds.
+#: Best effort loses whole clouds when a 12 MB burst overflows the receive buffer (this VM caps it at 4 MiB), most
+#: often while the node is still converting the cloud before, so each cloud of a pair is published again (same
+#: stamp) until the node has it; observed on an idle 2-core VM: up to 19 tries of a pair, a few of a single cloud.
 ATTEMPTS = 30
-#: Between the target and the source of a pair: one cloud at a time in the node's receive buffer, as two sensors.
-PAIR_GAP_S = 1.0
-ARRIVAL_TIMEOUT_S = 8.0
+#: After a cloud arrived, before the next is sent: the node converts (and caps) one cloud at a time, as two sensors.
+SETTLE_S = 2.0
+ARRIVAL_TIMEOUT_S = 4.0
 RESULT_TIMEOUT_S = 120.0
 OUSTER_DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "t", "reflectivity", "ring", "ambient", "range"],
                          "formats": ["<f4", "<f4", "<f4", "<f4", "<u4", "<u2", "<u2", "<u2", "<u4"],
@@ -145,23 +146,29 @@ class ShippedNode:
         return int(self.pipeline.get(f"{role}_received", 0))
 
     def register(self, make: Any, reliability: str) -> tuple[int, dict[str, str], int]:
-        """Publish target and source made by ``make(role, stamp_ns)`` until the node gets both; wait for the verdict.
+        """Deliver the target, then the source, made by ``make(role, stamp_ns)`` with one stamp; wait for the verdict.
 
-        Returns (source stamp, verdict, attempts).
+        Each cloud is published again until the node counts it received (a lost copy is never counted, so the
+        stamp stays new to the node), then the node is given :data:`SETTLE_S` to convert it. Returns (source
+        stamp, verdict, publications of the two clouds together).
         """
         publishers = {role: self.publisher(role, reliability) for role in ("target", "source")}
         assert self.spin_until(lambda: bool(self.pipeline), 30.0), "no /diagnostics from the node"
-        for attempt in range(1, ATTEMPTS + 1):
-            before = {role: self.received(role) for role in publishers}
-            stamp_ns = time.time_ns()
-            for role, publisher in publishers.items():
+        stamp_ns = time.time_ns()
+        publications = 0
+        for role, publisher in publishers.items():
+            for _ in range(ATTEMPTS):
+                before = self.received(role)
                 publisher.publish(make(role, stamp_ns))
-                self.spin_until(lambda: False, PAIR_GAP_S)
-            if self.spin_until(lambda: all(self.received(r) > before[r] for r in publishers), ARRIVAL_TIMEOUT_S):
-                assert self.spin_until(lambda: stamp_ns in self.verdicts, RESULT_TIMEOUT_S), (
-                    f"no verdict on the pair stamped {stamp_ns}: {self.pipeline}")
-                return stamp_ns, self.verdicts[stamp_ns], attempt
-        raise AssertionError(f"the node received no complete pair in {ATTEMPTS} attempts: {self.pipeline}")
+                publications += 1
+                if self.spin_until(lambda: self.received(role) > before, ARRIVAL_TIMEOUT_S):
+                    break
+            else:
+                raise AssertionError(f"the node received no {role} cloud in {ATTEMPTS} tries: {self.pipeline}")
+            self.spin_until(lambda: False, SETTLE_S)
+        assert self.spin_until(lambda: stamp_ns in self.verdicts, RESULT_TIMEOUT_S), (
+            f"no verdict on the pair stamped {stamp_ns}: {self.pipeline}")
+        return stamp_ns, self.verdicts[stamp_ns], publications
 
     def close(self) -> None:
         self.executor.shutdown()

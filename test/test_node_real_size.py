@@ -4,8 +4,9 @@ The node runs from its console entry point with the shipped defaults (``mode:=pa
 entry point applies config/fastdds*.xml). The publisher is this test process, with Fast DDS's own defaults (shared
 memory and UDP, no profile), as a LiDAR driver would be: clouds of 2 MB (x y z intensity, the size of a KITTI
 HDL-64E sweep) and 12.6 MB (an Ouster OS1-128 frame, 48-byte points), best effort and reliable, and a real KITTI
-pair when ../shared is present. Best-effort delivery has no retransmission: a pair is sent again (new stamp) when
-the node did not receive it, up to ``shipped_node.ATTEMPTS`` times, and the test says how many it took.
+pair when ../shared is present. Best-effort delivery has no retransmission: each cloud of a pair is sent
+again (same stamp) until the node has it, up to ``shipped_node.ATTEMPTS`` times, and the test says how many clouds
+it took.
 """
 from __future__ import annotations
 
@@ -56,9 +57,9 @@ def test_2_mb_clouds_from_another_process_are_registered(shipped_node, lidar_pai
     clouds = {"source": densified(source, 125_000, 1), "target": densified(target, 125_000, 2)}
     make = lambda role, stamp_ns: xyzi_cloud(clouds[role], "lidar", stamp_ns)  # noqa: E731
     assert len(make("source", 0).data) == 2_000_000
-    stamp_ns, verdict, attempts = shipped_node.register(make, reliability)
+    stamp_ns, verdict, publications = shipped_node.register(make, reliability)
     assert_registered(shipped_node, stamp_ns, verdict, truth)
-    print(f"2 MB {reliability}: registered after {attempts} attempt(s)")
+    print(f"2 MB {reliability}: registered after {publications} clouds sent")
 
 
 @pytest.mark.parametrize("reliability", ["best_effort", "reliable"])
@@ -67,10 +68,10 @@ def test_12_mb_ouster_clouds_from_another_process_are_registered(shipped_node, l
     clouds = {"source": densified(source, 262_144, 3), "target": densified(target, 262_144, 4)}
     make = lambda role, stamp_ns: ouster_cloud(clouds[role], "os_lidar", stamp_ns)  # noqa: E731
     assert len(make("source", 0).data) == 12_582_912
-    stamp_ns, verdict, attempts = shipped_node.register(make, reliability)
+    stamp_ns, verdict, publications = shipped_node.register(make, reliability)
     assert_registered(shipped_node, stamp_ns, verdict, truth)
     assert int(shipped_node.pipeline["capped_inputs"]) >= 2  # above max_input_points: subsampled and counted
-    print(f"12 MB {reliability}: registered after {attempts} attempt(s)")
+    print(f"12 MB {reliability}: registered after {publications} clouds sent")
 
 
 def test_real_kitti_scans_from_another_process_are_registered(shipped_node):
@@ -78,7 +79,7 @@ def test_real_kitti_scans_from_another_process_are_registered(shipped_node):
         pytest.skip("../shared/data/real_lidar is not present")
     scans = {"target": np.load(KITTI_SCANS / "000000.npy"), "source": np.load(KITTI_SCANS / "000001.npy")}
     make = lambda role, stamp_ns: xyzi_cloud(scans[role].astype(np.float64), "velodyne", stamp_ns)  # noqa: E731
-    stamp_ns, verdict, attempts = shipped_node.register(make, "best_effort")
+    stamp_ns, verdict, publications = shipped_node.register(make, "best_effort")
     assert verdict.get("accepted") == "True", verdict
     assert shipped_node.spin_until(lambda: stamp_ns in shipped_node.poses, 10.0)
     # the README of the data: the scans register 0.68 m apart along the drive (x forward)
