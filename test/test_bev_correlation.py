@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import numpy as np
 import pytest
+import torch
 from scipy.spatial import cKDTree
 from synthetic_clouds import turned_about_z
 
@@ -131,11 +132,16 @@ def turned_pair():
 
 
 def test_the_search_registers_a_turned_pair_by_a_bev_candidate_alone(turned_pair):
-    """No classical candidate, no turned or scaled network view, one hypothesis, no budget: the bird's-eye
-    candidates alone register the pair, and the result says which answer was kept and what it cost."""
-    only_bev = {"heading_search": {"classical": None, "angles_deg": [], "scales": [], "hypotheses": 1}}
-    alone = FlatRegistrar("outdoor", overrides={"heading_search": {"below_confidence": 0.0}})
-    first = alone.register(turned_pair.source, turned_pair.target)
+    """An untrained network (the shipped one registers this pair itself), no classical candidate, no turned or
+    scaled network view, one hypothesis, no budget: the bird's-eye candidates alone register the pair, and the
+    result says which answer was kept and what it cost."""
+    untrained = {"weights": None}
+    only_bev = {**untrained, "heading_search": {"classical": None, "angles_deg": [], "scales": [], "hypotheses": 1,
+                                                "below_confidence": 1.0}}
+    torch.manual_seed(0)
+    first = FlatRegistrar("outdoor", overrides=untrained, time_budget_s=0.0, use_calibration=False).register(
+        turned_pair.source, turned_pair.target)
+    torch.manual_seed(0)
     result = FlatRegistrar("outdoor", overrides=only_bev, time_budget_s=None, use_calibration=False).register(
         turned_pair.source, turned_pair.target)
     truth = turned_pair.T_target_source

@@ -1,10 +1,11 @@
-"""Heading search: its settings, the turned and scaled pyramids, the fit score, and the shipped outdoor registrar on
-simulator pairs it registers only with the search (a turn, a loop closed the other way, a slide along a street, a
-corner seen at a finer scale), none of them trained on."""
+"""Heading search: its settings, the turned and scaled pyramids, the fit score, and the outdoor registrar with a
+network trained without turns (``NO_TURNS``) on simulator pairs it registers only with the search (a turn, a loop
+closed the other way, a slide along a street, a corner seen at a finer scale), none of them trained on."""
 from __future__ import annotations
 
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,6 +23,10 @@ from flat_ros.registration.heading_search import FitScorer, HeadingSearch, rotat
 
 pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
+#: The outdoor network trained without turns about z (the shipped file's predecessor, with its calibration): the
+#: search's job is to register, by its candidates and turned views, pairs turned beyond what a network has learned.
+#: The shipped file was trained with turns and registers these simulated pairs by itself.
+NO_TURNS = str(Path(__file__).resolve().parent / "assets" / "outdoor_no_turns.safetensors")
 SEARCH_OFF = {"heading_search": {"below_confidence": 0.0}}
 # The network's own views: no classical or bird's-eye candidate.
 NETWORK_VIEWS = {"heading_search": {"classical": None, "bev_correlation": None}}
@@ -33,7 +38,7 @@ EXHAUSTIVE = {"time_budget_s": None, "use_calibration": False}
 def network_search(overrides: dict | None = None) -> FlatRegistrar:
     """The shipped outdoor registrar searching every view of the network's, without the classical candidate."""
     section = {**NETWORK_VIEWS["heading_search"], **((overrides or {}).get("heading_search", {}))}
-    return FlatRegistrar("outdoor", overrides={"heading_search": section}, **EXHAUSTIVE)
+    return FlatRegistrar("outdoor", weights=NO_TURNS, overrides={"heading_search": section}, **EXHAUSTIVE)
 
 
 def registered(pair, result) -> bool:
@@ -87,7 +92,7 @@ def test_views_are_the_turns_then_every_heading_at_each_other_scale():
 def test_a_scaled_pyramid_is_the_cloud_voxelised_finer_and_scaled_up():
     """The network sees a scaled view at its own voxel: a cloud at scale 2 is voxelised at half the voxel and its
     points then lie a preset voxel apart, as at scale 1, with more of them."""
-    registrar = FlatRegistrar("outdoor")
+    registrar = FlatRegistrar("outdoor", weights=NO_TURNS)
     voxel = float(registrar.cfg["preprocessing"]["voxel_size"])
     x, y = np.meshgrid(np.arange(2.0, 14.0, 0.06), np.arange(2.0, 14.0, 0.06))
     cloud = np.stack([x.ravel(), y.ravel(), 0.1 * np.sin(x.ravel())], axis=1).astype(np.float32)   # a dense ground
@@ -102,7 +107,7 @@ def test_a_scaled_pyramid_is_the_cloud_voxelised_finer_and_scaled_up():
 
 def test_registrar_refuses_bad_settings_when_built():
     with pytest.raises(ValueError, match="heading_search.fit_radius"):
-        FlatRegistrar("outdoor", overrides={"heading_search": {"fit_radius": -1.0}})
+        FlatRegistrar("outdoor", weights=NO_TURNS, overrides={"heading_search": {"fit_radius": -1.0}})
 
 
 def test_turned_pyramid_is_the_rotated_cloud_with_the_same_neighbours():
@@ -138,7 +143,8 @@ def turn_pair():
 
 
 def test_a_pair_across_a_turn_is_registered_by_the_search(turn_pair):
-    straight = FlatRegistrar("outdoor", overrides=SEARCH_OFF).register(turn_pair.source, turn_pair.target)
+    straight_registrar = FlatRegistrar("outdoor", weights=NO_TURNS, overrides=SEARCH_OFF)
+    straight = straight_registrar.register(turn_pair.source, turn_pair.target)
     searched = network_search().register(turn_pair.source, turn_pair.target)
     assert not registered(turn_pair, straight)
     assert straight.source_heading_deg == 0.0 and "heading_search" not in straight.timings
@@ -161,8 +167,9 @@ def test_the_classical_candidate_registers_a_turn_without_the_network_views(turn
     the turned pair, and the result says the classical answer was kept."""
     only_classical = {"heading_search": {"angles_deg": [], "scales": [], "hypotheses": 1,
                                          "classical": "kiss_matcher", "bev_correlation": None}}
-    alone = FlatRegistrar("outdoor", overrides=SEARCH_OFF).register(turned_street.source, turned_street.target)
-    registrar = FlatRegistrar("outdoor", overrides=only_classical, **EXHAUSTIVE)
+    alone_registrar = FlatRegistrar("outdoor", weights=NO_TURNS, overrides=SEARCH_OFF)
+    alone = alone_registrar.register(turned_street.source, turned_street.target)
+    registrar = FlatRegistrar("outdoor", weights=NO_TURNS, overrides=only_classical, **EXHAUSTIVE)
     result = registrar.register(turned_street.source, turned_street.target)
     assert not registered(turned_street, alone)
     assert registered(turned_street, result), result.warnings
@@ -174,7 +181,7 @@ def test_the_cheap_candidates_are_weighed_before_the_network_s_own(turned_street
     """The search's candidates come bird's-eye candidates first (cheapest, and the strongest on real scans), then
     the classical answer (a first estimate that spends most of the budget must not leave them out), then further
     hypotheses of the first matches and the turned views."""
-    registrar = FlatRegistrar("outdoor", **EXHAUSTIVE)
+    registrar = FlatRegistrar("outdoor", weights=NO_TURNS, **EXHAUSTIVE)
     weighed: list[tuple[str, float, int]] = []
     hypotheses = registrar._hypotheses
 
@@ -196,7 +203,7 @@ def test_with_a_calibration_the_search_ends_at_the_first_trusted_winner(turned_s
     """Calibrated, no budget, a gate of 0.3: the first estimate is rejected, a candidate of the first view (a further
     hypothesis or the classical answer) wins and the gate accepts it, so the search stops there, before any turned
     view of the network."""
-    registrar = FlatRegistrar("outdoor", overrides={"min_p_correct": 0.3}, time_budget_s=None)
+    registrar = FlatRegistrar("outdoor", weights=NO_TURNS, overrides={"min_p_correct": 0.3}, time_budget_s=None)
     result = registrar.register(turned_street.source, turned_street.target)
     progress = result.heading_search
     assert registered(turned_street, result), result.warnings
@@ -221,10 +228,10 @@ def test_a_trusted_pair_is_not_searched():
     """The first estimate of a plain pair is accepted by the calibrated gate: the search does not run (and, without
     the calibration, the confidence alone keeps it off too)."""
     pair = simulate_pair("outdoor", 600001, (0.1, 0.95), separation_range_m=(10, 15))
-    result = FlatRegistrar("outdoor", time_budget_s=None).register(pair.source, pair.target)
+    result = FlatRegistrar("outdoor", weights=NO_TURNS, time_budget_s=None).register(pair.source, pair.target)
     assert registered(pair, result) and result.accepted
     assert result.heading_search is None and "heading_search" not in result.timings
-    uncalibrated = FlatRegistrar("outdoor", **EXHAUSTIVE).register(pair.source, pair.target)
+    uncalibrated = FlatRegistrar("outdoor", weights=NO_TURNS, **EXHAUSTIVE).register(pair.source, pair.target)
     assert uncalibrated.confidence >= 0.03 and uncalibrated.heading_search is None
 
 
@@ -236,7 +243,7 @@ def test_a_loop_closed_driving_the_other_way_is_registered_at_180_degrees():
     turn[:3, :3] = yaw_rotation(180.0)
     source = pair.source @ turn[:3, :3].T
     reversed_pair = replace(pair, source=source, T_target_source=pair.T_target_source @ np.linalg.inv(turn))
-    straight = FlatRegistrar("outdoor", overrides=SEARCH_OFF).register(source, pair.target)
+    straight = FlatRegistrar("outdoor", weights=NO_TURNS, overrides=SEARCH_OFF).register(source, pair.target)
     searched = network_search().register(source, pair.target)
     assert not registered(reversed_pair, straight)
     assert registered(reversed_pair, searched), searched.warnings
@@ -245,7 +252,7 @@ def test_a_loop_closed_driving_the_other_way_is_registered_at_180_degrees():
 
 @pytest.mark.ros
 def test_the_node_publishes_a_reversed_loop_closure_with_its_turn(harness_factory):
-    """Through the live node over Fast DDS (pair mode, outdoor preset as shipped): the reversed pair above is
+    """Through the live node over Fast DDS (pair mode, outdoor preset, ``NO_TURNS`` weights): the reversed pair above is
     registered, and ``~/quality`` says which candidate the search kept (the network at 180 degrees, or a
     bird's-eye or the rotation-invariant classical answer at the source's own heading)."""
     from flat_ros.ros.messages import matrix_from_pose
@@ -255,7 +262,7 @@ def test_the_node_publishes_a_reversed_loop_closure_with_its_turn(harness_factor
     turn = yaw_rotation(180.0)
     truth = pair.T_target_source.copy()
     truth[:3, :3] = truth[:3, :3] @ turn.T
-    harness = harness_factory(mode="pair", method="flat", preset="outdoor", voxel_size=0.0,
+    harness = harness_factory(mode="pair", method="flat", preset="outdoor", weights=NO_TURNS, voxel_size=0.0,
                               time_budget_s=3600.0)
     harness.send_points("target", pair.target, stamp(10.0), "map")
     harness.send_points("source", pair.source @ turn.T, stamp(10.0), "velodyne")

@@ -276,6 +276,20 @@ def test_fine_tuning_recipes_draw_pairs_the_first_run_never_saw(recipe: str, fir
     assert cfg["data"]["train_seed_start"] + 8 * trainer.total_steps <= cfg["data"]["val_seed_start"]
 
 
+@pytest.mark.parametrize("stage, before", [("train_outdoor_real_yaw90.yaml", "train_outdoor_real.yaml"),
+                                           ("train_outdoor_real_yaw180.yaml", "train_outdoor_real_yaw90.yaml")])
+def test_adapt_heading_stages_widen_the_turn_on_new_simulator_seeds(stage: str, before: str) -> None:
+    """Each stage of the adapt heading curriculum is its predecessor's recipe with a wider yaw range, and its
+    simulator pairs come from seeds neither the stage before nor the validation draws."""
+    cfg, base = _recipe(stage), _recipe(before)
+    assert _keys(cfg) == _keys(base) and cfg["preset"] == base["preset"]
+    assert cfg["data"]["augment_yaw_deg"] > base["data"]["augment_yaw_deg"]
+    base_steps = base["optim"]["epochs"] * base["optim"]["steps_per_epoch"]
+    steps = cfg["optim"]["epochs"] * cfg["optim"]["steps_per_epoch"]
+    assert cfg["data"]["train_seed_start"] >= base["data"]["train_seed_start"] + 8 * base_steps
+    assert cfg["data"]["train_seed_start"] + 8 * steps <= cfg["data"]["val_seed_start"]
+
+
 @pytest.mark.parametrize("data, message", [({"source": "pairs", "data_dir": None}, "set data.data_dir"),
                                            ({"source": "bags"}, "unknown data source 'bags'")])
 def test_bad_data_source_is_a_clear_error(data: dict[str, Any], message: str, tmp_path: Path) -> None:
