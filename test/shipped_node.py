@@ -20,7 +20,7 @@ NAMESPACE = "/real_size"
 BASE = f"{NAMESPACE}/flat_registration_node"
 #: Best effort loses whole clouds when a 12 MB burst overflows the receive buffer (this VM caps it at 4 MiB), most
 #: often while the node is still converting the cloud before, so each cloud of a pair is published again (same
-#: stamp) until the node has it; observed on an idle 2-core VM: up to 19 tries of a pair, a few of a single cloud.
+#: stamp) until the node has it; observed on an idle 2-core VM: 3-19 clouds sent for a 12 MB pair.
 ATTEMPTS = 30
 #: After a cloud arrived, before the next is sent: the node converts (and caps) one cloud at a time, as two sensors.
 SETTLE_S = 2.0
