@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -35,10 +36,15 @@ NETWORK_VIEWS = {"heading_search": {"classical": None, "bev_correlation": None}}
 EXHAUSTIVE = {"time_budget_s": None, "use_calibration": False}
 
 
+def no_turns_registrar(**kwargs: Any) -> FlatRegistrar:
+    """The outdoor registrar with the ``NO_TURNS`` network (``kwargs``: FlatRegistrar's)."""
+    return FlatRegistrar("outdoor", weights=NO_TURNS, **kwargs)
+
+
 def network_search(overrides: dict | None = None) -> FlatRegistrar:
-    """The shipped outdoor registrar searching every view of the network's, without the classical candidate."""
+    """The ``NO_TURNS`` outdoor registrar searching every view of the network's, without the classical candidate."""
     section = {**NETWORK_VIEWS["heading_search"], **((overrides or {}).get("heading_search", {}))}
-    return FlatRegistrar("outdoor", weights=NO_TURNS, overrides={"heading_search": section}, **EXHAUSTIVE)
+    return no_turns_registrar(overrides={"heading_search": section}, **EXHAUSTIVE)
 
 
 def registered(pair, result) -> bool:
@@ -92,7 +98,7 @@ def test_views_are_the_turns_then_every_heading_at_each_other_scale():
 def test_a_scaled_pyramid_is_the_cloud_voxelised_finer_and_scaled_up():
     """The network sees a scaled view at its own voxel: a cloud at scale 2 is voxelised at half the voxel and its
     points then lie a preset voxel apart, as at scale 1, with more of them."""
-    registrar = FlatRegistrar("outdoor", weights=NO_TURNS)
+    registrar = no_turns_registrar()
     voxel = float(registrar.cfg["preprocessing"]["voxel_size"])
     x, y = np.meshgrid(np.arange(2.0, 14.0, 0.06), np.arange(2.0, 14.0, 0.06))
     cloud = np.stack([x.ravel(), y.ravel(), 0.1 * np.sin(x.ravel())], axis=1).astype(np.float32)   # a dense ground
@@ -107,7 +113,7 @@ def test_a_scaled_pyramid_is_the_cloud_voxelised_finer_and_scaled_up():
 
 def test_registrar_refuses_bad_settings_when_built():
     with pytest.raises(ValueError, match="heading_search.fit_radius"):
-        FlatRegistrar("outdoor", weights=NO_TURNS, overrides={"heading_search": {"fit_radius": -1.0}})
+        no_turns_registrar(overrides={"heading_search": {"fit_radius": -1.0}})
 
 
 def test_turned_pyramid_is_the_rotated_cloud_with_the_same_neighbours():
@@ -143,8 +149,7 @@ def turn_pair():
 
 
 def test_a_pair_across_a_turn_is_registered_by_the_search(turn_pair):
-    straight_registrar = FlatRegistrar("outdoor", weights=NO_TURNS, overrides=SEARCH_OFF)
-    straight = straight_registrar.register(turn_pair.source, turn_pair.target)
+    straight = no_turns_registrar(overrides=SEARCH_OFF).register(turn_pair.source, turn_pair.target)
     searched = network_search().register(turn_pair.source, turn_pair.target)
     assert not registered(turn_pair, straight)
     assert straight.source_heading_deg == 0.0 and "heading_search" not in straight.timings
@@ -167,9 +172,8 @@ def test_the_classical_candidate_registers_a_turn_without_the_network_views(turn
     the turned pair, and the result says the classical answer was kept."""
     only_classical = {"heading_search": {"angles_deg": [], "scales": [], "hypotheses": 1,
                                          "classical": "kiss_matcher", "bev_correlation": None}}
-    alone_registrar = FlatRegistrar("outdoor", weights=NO_TURNS, overrides=SEARCH_OFF)
-    alone = alone_registrar.register(turned_street.source, turned_street.target)
-    registrar = FlatRegistrar("outdoor", weights=NO_TURNS, overrides=only_classical, **EXHAUSTIVE)
+    alone = no_turns_registrar(overrides=SEARCH_OFF).register(turned_street.source, turned_street.target)
+    registrar = no_turns_registrar(overrides=only_classical, **EXHAUSTIVE)
     result = registrar.register(turned_street.source, turned_street.target)
     assert not registered(turned_street, alone)
     assert registered(turned_street, result), result.warnings
@@ -181,7 +185,7 @@ def test_the_cheap_candidates_are_weighed_before_the_network_s_own(turned_street
     """The search's candidates come bird's-eye candidates first (cheapest, and the strongest on real scans), then
     the classical answer (a first estimate that spends most of the budget must not leave them out), then further
     hypotheses of the first matches and the turned views."""
-    registrar = FlatRegistrar("outdoor", weights=NO_TURNS, **EXHAUSTIVE)
+    registrar = no_turns_registrar(**EXHAUSTIVE)
     weighed: list[tuple[str, float, int]] = []
     hypotheses = registrar._hypotheses
 
@@ -203,7 +207,7 @@ def test_with_a_calibration_the_search_ends_at_the_first_trusted_winner(turned_s
     """Calibrated, no budget, a gate of 0.3: the first estimate is rejected, a candidate of the first view (a further
     hypothesis or the classical answer) wins and the gate accepts it, so the search stops there, before any turned
     view of the network."""
-    registrar = FlatRegistrar("outdoor", weights=NO_TURNS, overrides={"min_p_correct": 0.3}, time_budget_s=None)
+    registrar = no_turns_registrar(overrides={"min_p_correct": 0.3}, time_budget_s=None)
     result = registrar.register(turned_street.source, turned_street.target)
     progress = result.heading_search
     assert registered(turned_street, result), result.warnings
@@ -228,10 +232,10 @@ def test_a_trusted_pair_is_not_searched():
     """The first estimate of a plain pair is accepted by the calibrated gate: the search does not run (and, without
     the calibration, the confidence alone keeps it off too)."""
     pair = simulate_pair("outdoor", 600001, (0.1, 0.95), separation_range_m=(10, 15))
-    result = FlatRegistrar("outdoor", weights=NO_TURNS, time_budget_s=None).register(pair.source, pair.target)
+    result = no_turns_registrar(time_budget_s=None).register(pair.source, pair.target)
     assert registered(pair, result) and result.accepted
     assert result.heading_search is None and "heading_search" not in result.timings
-    uncalibrated = FlatRegistrar("outdoor", weights=NO_TURNS, **EXHAUSTIVE).register(pair.source, pair.target)
+    uncalibrated = no_turns_registrar(**EXHAUSTIVE).register(pair.source, pair.target)
     assert uncalibrated.confidence >= 0.03 and uncalibrated.heading_search is None
 
 
@@ -243,7 +247,7 @@ def test_a_loop_closed_driving_the_other_way_is_registered_at_180_degrees():
     turn[:3, :3] = yaw_rotation(180.0)
     source = pair.source @ turn[:3, :3].T
     reversed_pair = replace(pair, source=source, T_target_source=pair.T_target_source @ np.linalg.inv(turn))
-    straight = FlatRegistrar("outdoor", weights=NO_TURNS, overrides=SEARCH_OFF).register(source, pair.target)
+    straight = no_turns_registrar(overrides=SEARCH_OFF).register(source, pair.target)
     searched = network_search().register(source, pair.target)
     assert not registered(reversed_pair, straight)
     assert registered(reversed_pair, searched), searched.warnings
