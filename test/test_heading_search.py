@@ -324,3 +324,20 @@ def test_an_indoor_fragment_turned_the_other_way_is_registered_by_the_classical_
     assert not registered(turned, alone) and not alone.accepted
     assert registered(turned, result), result.warnings
     assert result.heading_search["chosen"] == "kiss_matcher"
+
+
+def test_a_candidate_that_repeats_the_first_answer_is_not_refined_again(monkeypatch):
+    """Indoor, the same "match" test pair as given, the gate set to 1 so that the search runs: KISS-Matcher's answer
+    lies within the calibration's ``distinct`` tolerance of the network's refined one, so it is counted as a
+    repeat and not refined (one refinement, the first estimate's), and the answer is the first estimate."""
+    pair = simulate_pair("indoor", 1000003, (0.3, 0.9))
+    search_off = FlatRegistrar("indoor", overrides=SEARCH_OFF).register(pair.source, pair.target)
+    registrar = FlatRegistrar("indoor", overrides={"min_p_correct": 1.0}, time_budget_s=None)
+    finished = []
+    finish = registrar._finish
+    monkeypatch.setattr(registrar, "_finish", lambda *args, **kwargs: finished.append(1) or finish(*args, **kwargs))
+    result = registrar.register(pair.source, pair.target)
+    progress = result.heading_search
+    assert progress["candidates_repeated"] == 1 and progress["candidates_scored"] == 0, progress
+    assert progress["chosen"] == "first" and len(finished) == 1
+    np.testing.assert_allclose(result.T_target_source, search_off.T_target_source, atol=1e-9)

@@ -61,7 +61,7 @@ def test_without_a_budget_the_search_weighs_every_view(doubtful_pair):
                                                                                           doubtful_pair.target)
     progress = result.heading_search
     assert not progress["stopped_by_budget"] and progress["views_run"] == progress["views_total"] == 8
-    assert progress["candidates_scored"] + progress["candidates_pruned"] >= 8
+    assert progress["candidates_scored"] + progress["candidates_pruned"] + progress["candidates_repeated"] >= 8
     assert not any(w.startswith("time budget") for w in result.warnings)
 
 

@@ -463,16 +463,19 @@ class FlatRegistrar:
         """The first estimate, or the candidate that fits the clouds best when it beats the first by the preset's
         ``min_fit_gain`` (any that succeeds when the first failed), and how far the search got; see
         :mod:`heading_search`. A hypothesis is refined only if it could win: its fit at ICP's correspondence
-        distance (the farthest ICP looks) must beat the fit to beat. Once ``deadline`` has passed no candidate is
-        added and the best so far is kept; with a calibration, the search also ends at the first winning candidate
-        the default gate accepts. The third value lists the final transforms of every answer weighed
-        (the first estimate's included), from which the calibration's runner-up is drawn."""
+        distance (the farthest ICP looks) must beat the fit to beat, and it must not repeat an answer already
+        weighed (within the calibration's ``distinct`` tolerance: its refinement would end in the same pose). Once
+        ``deadline`` has passed no candidate is added and the best so far is kept; with a calibration, the search
+        also ends at the first winning candidate the default gate accepts. The third value lists the final
+        transforms of every answer weighed (the first estimate's included), from which the calibration's runner-up
+        is drawn."""
         search = self.heading_search
         progress = SearchProgress(views_total=1 + search.room_axis_views + len(search.views()), views_run=1)
         with timer.stage("heading_search"):
             first_fit = None if first.failure else scorer.fit(first.T_final, search.fit_radius)
         reach = (float(self.cfg["refinement"]["max_correspondence_distance"]) if self.refine_method != "none"
                  else search.fit_radius)
+        voxel = float(self.cfg["preprocessing"]["voxel_size"])
         best, best_fit = None, -1.0
         notes: list[str] = []
         answers = [] if first.failure else [first.T_final]
@@ -484,6 +487,9 @@ class FlatRegistrar:
             if deadline.spent() and hypothesis.proposer not in paid_for:
                 progress.stopped_by_budget = True
                 break
+            if any(not distinct(hypothesis.estimate[0], T, voxel) for T in answers):
+                progress.candidates_repeated += 1   # ICP from it would end where that answer's did
+                continue
             to_beat = max(best_fit, -1.0 if first_fit is None else first_fit + search.min_fit_gain)
             with timer.stage("heading_search"):
                 loosest_fit = scorer.fit(hypothesis.estimate[0], max(reach, search.fit_radius))

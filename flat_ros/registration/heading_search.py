@@ -256,13 +256,15 @@ class Deadline:
 @dataclass
 class SearchProgress:
     """How far the heading search got: the network views run of those planned, the candidates refined and scored,
-    those left unrefined because even their loosest fit could not win, whether the time budget stopped it and
-    whether it ended early because a winning candidate was trusted (accepted by the calibrated gate)."""
+    those left unrefined because even their loosest fit could not win or because they repeat an answer already
+    weighed, whether the time budget stopped it and whether it ended early because a winning candidate was trusted
+    (accepted by the calibrated gate)."""
 
     views_total: int
     views_run: int = 0
     candidates_scored: int = 0
     candidates_pruned: int = 0
+    candidates_repeated: int = 0
     stopped_by_budget: bool = False
     stopped_when_trusted: bool = False
     #: The answer kept: "first" (the first estimate), "network" (another hypothesis or view of the network's),
