@@ -89,6 +89,8 @@ loss:
 heading_search:                    # no turns about z: RGB-D fragments share no up axis to turn about
   below_confidence: 0.03           # search when the gate rejects the first estimate (no calibration: below this confidence)
   classical: kiss_matcher          # rotation invariant: a camera held any way still gets a candidate
+  classical_voxel_size: null       # KISS-Matcher's voxel here (m; null: baselines.kiss_matcher's 5 cm); 0.1 is faster
+                                   # (model card: 0.97x FPFH's median time on real pairs) but registers fewer turned ones
   fit_radius: 0.025                # fit: share of source points this close to the target (m; half the voxel)
   min_fit_gain: 0.01               # the candidate replaces the estimate only if its fit is higher by this much
   hypotheses: 1                    # no further RANSAC hypotheses

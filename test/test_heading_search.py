@@ -19,6 +19,7 @@ from flat_ros.geometry.preprocess import preprocess_cloud
 from flat_ros.geometry.pyramid import build_pyramid
 from flat_ros.quality import QualityThresholds, assess
 from flat_ros.registration import flat_registrar
+from flat_ros.registration.factory import build_registrar
 from flat_ros.registration.flat_registrar import FlatRegistrar
 from flat_ros.registration.heading_search import FitScorer, HeadingSearch, rotated_pyramid, yaw_rotation
 
@@ -81,6 +82,8 @@ def test_settings_from_a_preset_and_off_without_a_section():
     ({"hypotheses": 0}, "hypotheses must be an integer in"),
     ({"hypotheses": 2.5}, "hypotheses must be an integer"),
     ({"classical": "ndt"}, "classical must be one of"),
+    ({"classical_voxel_size": 0}, "classical_voxel_size must be > 0"),
+    ({"classical_voxel_size": "fine"}, "must be numbers"),
 ])
 def test_bad_settings_are_clear_errors(section, message):
     with pytest.raises(ValueError, match=message):
@@ -179,6 +182,16 @@ def test_the_classical_candidate_registers_a_turn_without_the_network_views(turn
     assert registered(turned_street, result), result.warnings
     assert result.heading_search["chosen"] == "kiss_matcher" and result.timings["classical"] > 0.0
     assert any(w.startswith("heading search: the kiss_matcher estimate, refined,") for w in result.warnings)
+
+
+def test_the_classical_candidate_runs_at_its_own_voxel_and_the_baseline_at_its_own():
+    """``classical_voxel_size`` sets the search's KISS-Matcher voxel only: at 0.1 m the indoor candidate runs
+    coarser while the KISS-Matcher baseline of the same preset keeps its 5 cm; null (the shipped preset) falls
+    back to the baseline's voxel."""
+    coarse = FlatRegistrar(preset="indoor", overrides={"heading_search": {"classical_voxel_size": 0.1}})
+    assert coarse.classical.voxel_size == pytest.approx(0.1)
+    assert build_registrar("kiss_matcher", "indoor").voxel_size == pytest.approx(0.05)
+    assert FlatRegistrar(preset="indoor").classical.voxel_size == pytest.approx(0.05)
 
 
 def test_the_cheap_candidates_are_weighed_before_the_network_s_own(turned_street, monkeypatch):

@@ -158,7 +158,9 @@ class FlatRegistrar:
         self.classical = None
         if self.heading_search.enabled and self.heading_search.classical is not None:
             try:
-                self.classical = build_registrar(self.heading_search.classical, preset)
+                voxel = self.heading_search.classical_voxel_size
+                self.classical = build_registrar(self.heading_search.classical, preset,
+                                                 **({} if voxel is None else {"voxel_size": voxel}))
             except ImportError as error:   # an optional dependency: the network's candidates still run
                 LOG.warning("flat_ros: heading_search.classical %s is not installed (%s): the search goes on "
                             "without it", self.heading_search.classical, error)

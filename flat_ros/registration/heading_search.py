@@ -16,8 +16,9 @@ accepted; without one, when the confidence is below ``heading_search.below_confi
 this order, the bird's-eye candidates (``bev_correlation``, the outdoor presets: the source's plan slid over the
 target's at every yaw, :mod:`flat_ros.registration.bev_correlation`; about 0.2 s and an ICP each), the answer of
 a classical global registration (``classical``: KISS-Matcher in the shipped presets, rotation invariant and about
-0.3 s a real scan pair), both first because they do not depend on the network and a first estimate that spends
-most of the budget must not leave them out, then the further RANSAC hypotheses of the first matches, then, where a
+0.3 s a real scan pair; at ``classical_voxel_size``, null: the voxel of the preset's baseline), both first
+because they do not depend on the network and a first estimate that spends most of the budget must not leave them
+out, then the further RANSAC hypotheses of the first matches, then, where a
 preset sets ``room_axes`` (an indoor option, off in the shipped presets), the network's view of the source turned
 by the best rotation laying its dominant surface directions onto the target's (:mod:`flat_ros.registration.room_axes`;
 skipped when that rotation is within ``ROOM_AXIS_VIEW_MIN_TURN_DEG`` of the first estimate's: the network has seen
@@ -97,6 +98,7 @@ class HeadingSearch:
     hypotheses: int = 1
     scales: tuple[float, ...] = ()
     classical: str | None = None
+    classical_voxel_size: float | None = None
     steep_surfaces: bool = False
     bev: BevCorrelation | None = None
     room_axes: RoomAxes | None = None
@@ -113,6 +115,9 @@ class HeadingSearch:
         if self.classical not in CLASSICAL:
             raise ValueError(f"{SECTION}.classical must be one of {[c for c in CLASSICAL if c]} or null, got "
                              f"{self.classical!r}")
+        if self.classical_voxel_size is not None and not (math.isfinite(self.classical_voxel_size)
+                                                          and self.classical_voxel_size > 0.0):
+            raise ValueError(f"{SECTION}.classical_voxel_size must be > 0 (m) or null, got {self.classical_voxel_size}")
         if self.below_confidence > 0.0 and not (self.angles_deg or self.scales or self.classical or self.bev
                                                 or self.room_axes):
             raise ValueError(f"{SECTION}.below_confidence is {self.below_confidence} but angles_deg and scales are "
@@ -133,7 +138,7 @@ class HeadingSearch:
         if not isinstance(section, dict):
             raise ValueError(f"{SECTION} must be a mapping, got {type(section).__name__}")
         known = {"below_confidence", "angles_deg", "min_fit_gain", "fit_radius", "hypotheses", "scales", "classical",
-                 "steep_surfaces", BEV_KEY, ROOM_AXES_KEY}
+                 "classical_voxel_size", "steep_surfaces", BEV_KEY, ROOM_AXES_KEY}
         unknown = sorted(set(section) - known)
         if unknown:
             raise ValueError(f"{SECTION}: unknown keys {unknown} (known: {sorted(known)})")
@@ -143,6 +148,7 @@ class HeadingSearch:
             if not isinstance(values, (list, tuple)):
                 raise ValueError(f"{SECTION}.{key} must be a list of numbers, got {values!r}")
         steep = section.get("steep_surfaces", False)
+        classical_voxel = section.get("classical_voxel_size")
         if not isinstance(steep, bool):
             raise ValueError(f"{SECTION}.steep_surfaces must be true or false, got {steep!r}")
         try:
@@ -152,7 +158,9 @@ class HeadingSearch:
                        min_fit_gain=float(section.get("min_fit_gain", 0.0)),
                        fit_radius=float(section.get("fit_radius", 1.0)),
                        hypotheses=_integer(section.get("hypotheses", 1), "hypotheses"),
-                       classical=section.get("classical"), steep_surfaces=steep,
+                       classical=section.get("classical"),
+                       classical_voxel_size=None if classical_voxel is None else float(classical_voxel),
+                       steep_surfaces=steep,
                        bev=BevCorrelation.from_section(section.get(BEV_KEY)),
                        room_axes=RoomAxes.from_section(section.get(ROOM_AXES_KEY)))
         except (TypeError, ValueError) as error:
