@@ -9,24 +9,24 @@ features depend on the heading a scan is seen at. Pairs taken across a 90-degree
 other way, then get almost no right correspondences at the heading they come in, while the same pair with the source
 turned by the right multiple of 90 degrees registers. And on a straight street the best RANSAC consensus can be a
 slide along it while the truth is the next hypothesis: ``hypotheses`` estimates per heading, each from the matches
-the ones before it leave (:func:`flat_ros.registration.estimation.sequential_estimates`). The search costs nothing on
-trusted pairs: with a calibration (:mod:`flat_ros.registration.calibration`) it runs only when the first estimate
+the ones before it leave (:func:`flat_ros.registration.estimation.sequential_estimates`). The search costs nothing
+on trusted pairs: with a calibration (:mod:`flat_ros.registration.calibration`) it runs only when the first estimate
 failed or the default gate (``min_p_correct``) rejects it, and it ends at the first candidate that wins and is
-accepted; without one, when the confidence is below ``heading_search.below_confidence`` (0.03). It weighs, in
-this order, the bird's-eye candidates (``bev_correlation``, the outdoor presets: the source's plan slid over the
-target's at every yaw, :mod:`flat_ros.registration.bev_correlation`; about 0.2 s and an ICP each), the answer of
-a classical global registration (``classical``: KISS-Matcher in the shipped presets, rotation invariant and about
-0.3 s a real scan pair; at ``classical_voxel_size``, null: the voxel of the preset's baseline), both first
-because they do not depend on the network and a first estimate that spends most of the budget must not leave them
-out, then the further RANSAC hypotheses of the first matches, then, where a
-preset sets ``room_axes`` (an indoor option, off in the shipped presets), the network's view of the source turned
-by the best rotation laying its dominant surface directions onto the target's (:mod:`flat_ros.registration.room_axes`;
-skipped when that rotation is within ``ROOM_AXIS_VIEW_MIN_TURN_DEG`` of the first estimate's: the network has seen
-that view), then each of ``angles_deg`` at each scale,
-and keeps the candidate that fits best, if its fit beats the first one's by ``min_fit_gain``. The outdoor presets
-try 90, 180 and 270 degrees (180 for loops closed driving the other way: the first 48 pairs of the KITTI-protocol
-test set with the source turned by 180 degrees register none without the search) and 3 hypotheses per heading,
-within the preset's time budget; see the outdoor model card for what each part adds.
+accepted; without one, when the confidence is below ``heading_search.below_confidence`` (0.03). It weighs, in this
+order, the bird's-eye candidates (``bev_correlation``, the outdoor presets: the source's plan slid over the target's
+at every yaw, :mod:`flat_ros.registration.bev_correlation`; about 0.2 s and an ICP each), the answer of a classical
+global registration (``classical``: KISS-Matcher in the shipped presets, rotation invariant and about 0.3 s a real
+scan pair; at ``classical_voxel_size``, null: the voxel of the preset's baseline), both first because they do not
+depend on the network and a first estimate that spends most of the budget must not leave them out, then the further
+RANSAC hypotheses of the first matches, then, where a preset sets ``room_axes`` (an indoor option, off in the
+shipped presets), the network's view of the source turned by the best rotation laying its dominant surface
+directions onto the target's (:mod:`flat_ros.registration.room_axes`; skipped when that rotation is within
+``ROOM_AXIS_VIEW_MIN_TURN_DEG`` of the first estimate's: the network has seen that view), then each of
+``angles_deg`` at each scale, and keeps the candidate that fits best, if its fit beats the first one's by
+``min_fit_gain``. The outdoor presets try 90, 180 and 270 degrees (180 for loops closed driving the other way: the
+first 48 pairs of the KITTI-protocol test set with the source turned by 180 degrees register none without the
+search) and 3 hypotheses per heading, within the preset's time budget; see the outdoor model card for what each part
+adds.
 
 Scales: at a corner a wrong 90-degree estimate can fit almost as well as the truth, and the network's matches
 change with the voxel grid it sees. ``scales`` runs every heading again on both clouds voxelised at the preset's
