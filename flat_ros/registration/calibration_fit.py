@@ -165,7 +165,7 @@ def fit_rows(rows: list[dict], registrar: FlatRegistrar, protocol: str, descript
     X = np.array([[row["evidence"][name] for name in FEATURES] for row in usable], dtype=np.float64)
     y = np.array([row["right"] for row in usable], dtype=bool)
     mean, scale, coef, intercept = fit_logistic(X, y, l2)
-    voxel = float(registrar.cfg["preprocessing"]["voxel_size"])
+    voxel = registrar.voxel_size
     model = CalibrationModel(preset=str(registrar.cfg["preset"]), protocol=protocol, fit_radius=0.5 * voxel,
                              voxel_size=voxel, mean=mean.tolist(), scale=scale.tolist(), coef=coef.tolist(),
                              intercept=intercept, min_p_correct=0.0,

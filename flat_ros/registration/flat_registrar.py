@@ -198,6 +198,11 @@ class FlatRegistrar:
         """True when weights were loaded."""
         return self.weights_path is not None
 
+    @property
+    def voxel_size(self) -> float:
+        """The preset's input voxel (m): the unit of the search's and the calibration's distances."""
+        return float(self.cfg["preprocessing"]["voxel_size"])
+
     def _pyramid(self, points: np.ndarray) -> Pyramid:
         pre = self.cfg["preprocessing"]
         pyramid = build_pyramid(points, float(pre["voxel_size"]), int(pre["num_stages"]),
@@ -416,7 +421,7 @@ class FlatRegistrar:
         with timer.stage(ROOM_AXES_KEY):
             candidates = self.heading_search.room_axes.candidates_of(
                 scorer.source, np.asarray(scorer.tree.data),
-                NORMAL_RADIUS_VOXELS * float(self.cfg["preprocessing"]["voxel_size"]))
+                NORMAL_RADIUS_VOXELS * self.voxel_size)
         for turn in self._room_axis_turns(first, candidates):
             if deadline.spent():
                 progress.stopped_by_budget = True
@@ -457,7 +462,7 @@ class FlatRegistrar:
         (:mod:`flat_ros.geometry.surfaces`: the ground rings of a LiDAR fit a zero motion), else all."""
         if not self.heading_search.steep_surfaces:
             return cloud
-        return steep_surface_points(cloud, NORMAL_RADIUS_VOXELS * float(self.cfg["preprocessing"]["voxel_size"]))
+        return steep_surface_points(cloud, NORMAL_RADIUS_VOXELS * self.voxel_size)
 
     def _search_headings(self, first: _Estimate, first_matches: _Matches, src: np.ndarray, tgt: np.ndarray,
                          pyr_src: Pyramid, pyr_tgt: Pyramid, scorer: FitScorer, timer: StageTimer,
@@ -477,7 +482,7 @@ class FlatRegistrar:
             first_fit = None if first.failure else scorer.fit(first.T_final, search.fit_radius)
         reach = (float(self.cfg["refinement"]["max_correspondence_distance"]) if self.refine_method != "none"
                  else search.fit_radius)
-        voxel = float(self.cfg["preprocessing"]["voxel_size"])
+        voxel = self.voxel_size
         best, best_fit = None, -1.0
         notes: list[str] = []
         answers = [] if first.failure else [first.T_final]
@@ -547,7 +552,7 @@ class FlatRegistrar:
         number of answers weighed."""
         if chosen.evidence_cache is not None and chosen.evidence_cache[0] == len(answers):
             return chosen.evidence_cache[1]
-        voxel = float(self.cfg["preprocessing"]["voxel_size"])
+        voxel = self.voxel_size
         with timer.stage("calibration"):
             if chosen.next_hypotheses is None:
                 further = (sequential_estimates(chosen.corr, chosen.patch, self.cfg["estimation"], 1,
@@ -610,7 +615,7 @@ class FlatRegistrar:
         with timer.stage("calibration"):   # the fits of the search and the evidence share the target's KD-tree
             scorer = FitScorer(self._fit_points(pyr_src.points[0].cpu().numpy()),
                                self._fit_points(pyr_tgt.points[0].cpu().numpy()),
-                               0.5 * float(self.cfg["preprocessing"]["voxel_size"]))
+                               0.5 * self.voxel_size)
         if self._search_wanted(first, scorer, timer):
             chosen, progress, answers = self._search_headings(first, first_matches, src, tgt, pyr_src, pyr_tgt,
                                                               scorer, timer, deadline)
