@@ -320,23 +320,35 @@ def test_a_corner_is_registered_by_the_finer_view():
     assert assess(scaled, QualityThresholds()).as_dict()["input_scale"] == 1.15
 
 
-def test_an_indoor_fragment_turned_the_other_way_is_registered_by_the_classical_candidate():
-    """Indoor preset, no budget: the fourth "match" test pair (seed 1 000 003, where KISS-Matcher's multi-threaded
-    answer is the same run to run) with its source turned by 150 degrees about a tilted axis (a camera held upside
-    down); the network alone misses it, the gate rejects that answer and the
-    rotation-invariant classical candidate registers it (the gate, fitted on simulated rooms, stays cautious)."""
+@pytest.fixture(scope="module")
+def upside_down_fragment():
+    """The fourth "match" test pair (seed 1 000 003, where KISS-Matcher's multi-threaded answer is the same run to
+    run) with its source turned by 150 degrees about a tilted axis (a camera held upside down)."""
     from flat_ros.geometry.transforms import axis_angle_to_matrix
 
     pair = simulate_pair("indoor", 1000003, (0.3, 0.9))
     turn = np.eye(4)
     turn[:3, :3] = axis_angle_to_matrix(np.radians(150.0) * np.array([1.0, 1.0, 0.5]) / 1.5)
-    turned = replace(pair, source=pair.source @ turn[:3, :3].T,
-                     T_target_source=pair.T_target_source @ np.linalg.inv(turn))
+    return replace(pair, source=pair.source @ turn[:3, :3].T,
+                   T_target_source=pair.T_target_source @ np.linalg.inv(turn))
+
+
+@pytest.mark.parametrize("budget", [None, 1e-3], ids=["no budget", "budget spent by the first estimate"])
+def test_an_indoor_fragment_turned_the_other_way_is_registered_by_the_classical_candidate(upside_down_fragment,
+                                                                                          budget):
+    """Indoor preset: the network alone misses the upside-down fragment, the gate rejects that answer and the
+    rotation-invariant classical candidate registers it (the gate, fitted on simulated rooms, stays cautious).
+    A budget the first estimate alone spends still leaves that candidate (a slow machine must not lose it); a
+    budget of 0 returns the first estimate."""
+    turned = upside_down_fragment
     alone = FlatRegistrar("indoor", overrides=SEARCH_OFF).register(turned.source, turned.target)
-    result = FlatRegistrar("indoor", time_budget_s=None).register(turned.source, turned.target)
+    result = FlatRegistrar("indoor", time_budget_s=budget).register(turned.source, turned.target)
     assert not registered(turned, alone) and not alone.accepted
     assert registered(turned, result), result.warnings
     assert result.heading_search["chosen"] == "kiss_matcher"
+    first_only = FlatRegistrar("indoor", time_budget_s=0.0).register(turned.source, turned.target)
+    assert "classical" not in first_only.timings and first_only.heading_search["candidates_scored"] == 0
+    np.testing.assert_allclose(first_only.T_target_source, alone.T_target_source, atol=1e-9)
 
 
 def test_a_candidate_that_repeats_the_first_answer_is_not_refined_again(monkeypatch):

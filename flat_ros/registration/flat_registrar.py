@@ -330,23 +330,25 @@ class FlatRegistrar:
         classical registration's answer (with its own matches as the correspondences; both first, because they do
         not depend on the network and a first estimate that spends most of the budget must not leave them out),
         the further RANSAC hypotheses of the first estimate's matches, then up to ``hypotheses`` of each other
-        view's (the source turned by room-axis rotations, turned about z, scaled clouds); no further network pass or
-        RANSAC once ``deadline`` has passed
-        (``progress`` says so). The target's encoding at each scale is computed once and shared by every turn of
-        the source. None starts from the initial guess: the first
-        estimate already did when its learned estimate failed. A scale whose clouds cannot be prepared (too many
-        superpoints) is skipped, and ``notes`` says so."""
+        view's (the source turned by room-axis rotations, turned about z, scaled clouds); no bird's-eye candidates,
+        network pass or RANSAC once ``deadline`` has passed (``progress`` says so). The classical answer is the
+        exception: unless the budget is 0 it is computed even when the first estimate alone spent the budget. The
+        target's encoding at each scale is computed once and shared by every turn of the source. None starts from
+        the initial guess: the first estimate already did when its learned estimate failed. A scale whose clouds
+        cannot be prepared (too many superpoints) is skipped, and ``notes`` says so."""
         count = self.heading_search.hypotheses
         cfg = self.cfg["estimation"]
         if self.heading_search.bev is not None:
             if deadline.spent():
                 progress.stopped_by_budget = True
-                return
-            yield from self._bev_hypotheses(scorer, first_matches, timer)
+            else:
+                yield from self._bev_hypotheses(scorer, first_matches, timer)
+        if deadline.budget_s == 0.0:   # a budget of 0 asks for the first estimate alone
+            progress.stopped_by_budget = True
+            return
         if self.classical is not None:
-            if deadline.spent():
-                progress.stopped_by_budget = True
-                return
+            # weighed even when the first estimate spent the budget: one registration and one ICP on capped clouds
+            # cost less than a network pass, and without it a turned fragment has no candidate on a slow machine
             with timer.stage("classical"):
                 try:   # on clouds capped as the refinement's, so that a huge input cannot make it run for minutes
                     proposal = self.classical.register(*(self._classical_view(cloud) for cloud in (src, tgt)))

@@ -247,7 +247,9 @@ class Deadline:
     """The latency budget of one registration, started when the registration starts: the heading search adds no
     candidate (network pass, RANSAC hypothesis or refinement) once it is spent, so a pair takes at most the budget
     plus the one stage that was running when it ran out (a network view, or the classical answer, which is refined
-    and scored once paid for)."""
+    and scored once paid for). The classical answer is also computed when the first estimate alone spent the budget
+    (unless the budget is 0): a first estimate slower than the budget, on a slow machine or a large cloud, must
+    not leave a turned input without its rotation-invariant candidate."""
 
     budget_s: float | None
     start: float = field(default_factory=time.perf_counter)
