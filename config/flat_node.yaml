@@ -17,7 +17,7 @@
     # matching and estimation (sentinels keep the preset's value)
     tau_c: -1.0
     max_correspondences: 0
-    estimator: ''                 # '' | lgr | ransac
+    estimator: ''                 # '' | lgr | ransac | seeded_ransac
     heading_search_below_confidence: -1.0   # -1 = the preset's (0.03: search when the gate rejects), 0 = off
     time_budget_s: -1.0           # s per pair, search included; -1 = the preset's, 0 = the first estimate
     # input admission (live)

@@ -1,7 +1,8 @@
 # Fine-tuning recipe for the indoor preset: a warm restart (lr 7.5e-5, seeds the first run never used) from the
 # weights of config/train_indoor.yaml (whose schedule had decayed to 5e-5 by its step 4 500), on rooms with corner
 # blocks and pillars:
-#   flat-ros train --config config/train_indoor_finetune.yaml --init-weights flat_ros/weights/indoor.safetensors
+#   flat-ros train --config config/train_indoor_finetune.yaml --init-weights runs/indoor/snapshots/step_4500.safetensors
+# (stage 2 of the shipped indoor file, its step 1 600: flat_ros/weights/indoor.md)
 preset: indoor
 output_dir: runs/indoor_rooms
 seed: 7

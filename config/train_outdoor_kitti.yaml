@@ -1,6 +1,7 @@
 # Fine-tuning recipe for the outdoor preset on KITTI-protocol simulator pairs (scans 10-20 m apart, as KITTI's
 # training pairs are at least 10 m apart), starting from the weights of config/train_outdoor.yaml, which saw
-# 0-60 m: flat-ros train --config config/train_outdoor_kitti.yaml --init-weights flat_ros/weights/outdoor.safetensors
+# 0-60 m (stage 2 of the shipped outdoor file: flat_ros/weights/outdoor.md):
+#   flat-ros train --config config/train_outdoor_kitti.yaml --init-weights runs/outdoor/snapshots/step_3900.safetensors
 preset: outdoor
 output_dir: runs/outdoor_kitti
 seed: 11

@@ -1,8 +1,9 @@
-# Recipe of `flat-ros adapt` for the shipped outdoor weights: real LiDAR pairs mined from a recording, mixed with
-# simulator pairs drawn with the real-sensor models and clutter (so the model does not forget the simulator and sees
-# varied sensors), one cloud of every pair turned by up to 45 degrees about the up axis (the heading search's 90-degree
-# turns cover the rest of the circle; a compact network learns a quadrant in a CPU run, not the whole circle) and
-# tilted by up to 5 degrees (hand-held and car-mounted sensors).
+# Recipe of `flat-ros adapt` with turns, the first stage of the outdoor heading curriculum: real LiDAR pairs mined
+# from a recording, mixed with simulator pairs drawn with the real-sensor models and clutter (so the model does not
+# forget the simulator and sees varied sensors), one cloud of every pair turned by up to 45 degrees about the up axis
+# and tilted by up to 5 degrees (hand-held and car-mounted sensors). Stage 4 of the shipped outdoor file ran it with
+# --lr 3e-5 from stage 3 (config/train_outdoor_real_gentle.yaml); config/train_outdoor_real_yaw90.yaml and
+# _yaw180.yaml widen the turns to 90 and 180 degrees (flat_ros/weights/outdoor.md).
 #   flat-ros adapt SOURCE... --preset outdoor --train-config config/train_outdoor_real.yaml --out DIR --steps N
 preset: outdoor
 output_dir: runs/outdoor_real    # adapt writes to OUT/training instead
@@ -22,7 +23,7 @@ data:
   data_dir: null
   num_workers: 1
   augment: true
-  augment_yaw_deg: 45            # one cloud turned by up to this about z: the heading search turns by 90
+  augment_yaw_deg: 45            # one cloud turned by up to this about z (the curriculum's first stage)
   augment_tilt_deg: 5            # and tilted by up to this about a random horizontal axis
 optim:
   lr: 1.0e-4

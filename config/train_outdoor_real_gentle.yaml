@@ -1,8 +1,9 @@
-# Gentle recipe of `flat-ros adapt` for the outdoor weights on CPU: real LiDAR pairs mined from a recording, mixed
-# with simulator pairs of the kind the shipped weights were trained on (default sensor, no clutter, KITTI-like
-# separations), no new augmentation (the shipped weights saw none about z) and a learning rate a fifth of the
-# training's, so that a few hundred CPU steps teach the network real scans' appearance without losing what it knows
-# (config/train_outdoor_real.yaml adds yaw and tilt augmentation and varied sensors: a GPU-length recipe).
+# Gentle recipe of `flat-ros adapt` for the outdoor weights on CPU, stage 3 of the shipped outdoor file (its card,
+# flat_ros/weights/outdoor.md): real LiDAR pairs mined from a recording, mixed with simulator pairs of the kind
+# stages 1-2 were trained on (default sensor, no clutter, KITTI-like separations), no new augmentation (stages 1-2
+# saw no turns about z) and a learning rate a fifth of the KITTI fine-tune's, so that a few hundred CPU steps teach
+# the network real scans' appearance without losing what it knows. The heading curriculum then adds turns about z
+# (config/train_outdoor_real.yaml with --lr 3e-5, then _yaw90.yaml and _yaw180.yaml).
 #   flat-ros adapt SOURCE... --preset outdoor --train-config config/train_outdoor_real_gentle.yaml --out DIR --steps N
 preset: outdoor
 output_dir: runs/outdoor_real_gentle   # adapt writes to OUT/training instead
@@ -18,7 +19,7 @@ data:
   data_dir: null
   num_workers: 1
   augment: true
-  augment_yaw_deg: 0             # none: the shipped weights were trained without turns about z
+  augment_yaw_deg: 0             # none: the weights it starts from (stage 2) were trained without turns about z
   augment_tilt_deg: 0
 optim:
   lr: 3.0e-5                     # a fifth of the KITTI fine-tune's 1.5e-4
