@@ -22,7 +22,7 @@ backbone:
   fine_dim: 32                     # decoder output width (paper: 32)
   fine_stage: 0   # 0-based pyramid stage of the fine points (0 = 0.6 m, as GeoTransformer)
 transformer:
-  hidden_dim: 128                  # b (paper: 256)
+  hidden_dim: 128                  # b (the spec's outdoor width; the paper's indoor b is 256)
   num_heads: 4
   blocks: [self, cross, self, cross, self, cross]
   sigma_d: 4.8                     # distance embedding scale (m) = superpoint voxel
