@@ -1,7 +1,7 @@
 # Heading-free fine-tuning of the outdoor preset on simulator pairs: one cloud of every pair is turned by any angle
 # about the up axis and tilted by up to 3 degrees, so the network registers turned pairs itself (a loop closure
-# revisits a place from any heading). Starts from the shipped weights:
-#   flat-ros train --config config/train_outdoor_yaw.yaml --init-weights flat_ros/weights/outdoor.safetensors
+# revisits a place from any heading). Measured (outdoor card, rejected) from the simulator-only stage-1 file:
+#   flat-ros train --config config/train_outdoor_yaw.yaml --init-weights runs/outdoor/snapshots/step_3900.safetensors
 preset: outdoor
 output_dir: runs/outdoor_yaw
 seed: 13
