@@ -14,9 +14,9 @@ seed: 11
 data:
   source: simulator              # simulator | pairs (a pairs-format directory, see data_dir) | 3dmatch | kitti
   kind: outdoor
-  train_seed_start: 0            # training pairs use seeds [start, start + steps * ranks); tests use >= 10^6
+  train_seed_start: 2000000      # seeds [start, start + steps * ranks): above every evaluation set's (docs/training.md)
   overlap_range: [0.3, 0.95]
-  val_seed_start: 900000         # above the training seeds of up to 8 ranks (100000 steps * 8)
+  val_seed_start: 2900000        # above the training seeds of up to 8 ranks (100000 steps * 8)
   val_pairs: 100
   data_dir: null
   num_workers: 6                 # simulator and neighbour pyramids run in these worker processes

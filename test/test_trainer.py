@@ -250,13 +250,31 @@ def _keys(tree: Any, prefix: str = "") -> set[str]:
                                             ("train_outdoor_paper.yaml", "outdoor_paper")])
 def test_paper_recipes_build_a_trainer(recipe: str, preset: str, tmp_path: Path) -> None:
     """The paper-sized GPU recipes have every key of the shipped recipes and build their trainer (preset found,
-    training seeds clear of the validation and test seeds); training itself needs a GPU."""
+    training seeds clear of the validation seeds and of every evaluation set's: validation 500 000+, selection
+    600 000+, calibration 700 000+, the indoor design set 900 000+, tests below 1 500 000); training itself needs
+    a GPU."""
     cfg = _recipe(recipe)
     assert _keys(cfg) == _keys(_recipe("train_indoor.yaml"))
     trainer = Trainer(cfg, device="cpu", output_dir=str(tmp_path), quiet=True)
     assert trainer.cfg["preset"] == preset
     assert trainer.total_steps == cfg["optim"]["epochs"] * cfg["optim"]["steps_per_epoch"]
-    assert cfg["data"]["train_seed_start"] + 8 * trainer.total_steps <= cfg["data"]["val_seed_start"]
+    start = cfg["data"]["train_seed_start"]
+    assert start + 8 * trainer.total_steps <= cfg["data"]["val_seed_start"]
+    assert start >= 1_500_000 or start + 8 * trainer.total_steps <= 500_000
+
+
+@pytest.mark.parametrize("start, refused", [(999_990, True), (1_499_999, True), (1_500_000, False)])
+def test_training_seeds_that_reach_the_test_sets_are_refused(start: int, refused: bool, tmp_path: Path) -> None:
+    """A recipe whose training seeds (8 ranks' worth) would overlap the synthetic test sets' [10^6, 1.5 x 10^6) is
+    a clear error; one that trains above them builds."""
+    cfg = _recipe("train_tiny.yaml")
+    cfg["data"]["train_seed_start"] = start
+    cfg["data"]["val_seed_start"] = 3_000_000
+    if refused:
+        with pytest.raises(ValueError, match="would reach the synthetic test seeds"):
+            Trainer(cfg, device="cpu", output_dir=str(tmp_path), quiet=True)
+    else:
+        assert Trainer(cfg, device="cpu", output_dir=str(tmp_path), quiet=True).total_steps > 0
 
 
 @pytest.mark.parametrize("recipe, first_run", [("train_indoor_finetune.yaml", "train_indoor.yaml"),

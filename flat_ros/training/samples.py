@@ -22,8 +22,10 @@ from flat_ros.geometry.preprocess import preprocess_cloud
 from flat_ros.geometry.pyramid import build_pyramid
 
 RawPair = dict[str, Any]
-#: Simulator streams never collide with the seeds of the synthetic test sets (>= 10^6, see BENCHMARKS.md).
+#: Training streams never collide with the seeds of the synthetic test sets, [TEST_SEED_START, TEST_SEED_END)
+#: (tools/evaluate_weights.sh); a recipe may train below or above them.
 TEST_SEED_START = 1_000_000
+TEST_SEED_END = 1_500_000
 #: When the simulator finds no pair for a sample's seed (a room too cramped for the overlap asked for, say), the
 #: sample takes the seed this far above it, up to ``FALLBACK_TRIES`` times: far above every other seed range, so
 #: the stream stays a pure function of the index and shares no seed with validation, selection or test sets.
@@ -148,8 +150,10 @@ def build_pair_dataset(cfg: dict[str, Any], train_cfg: dict[str, Any], split: st
     sim_ratio = _sim_ratio(data)
     if source == "simulator" or (train and sim_ratio):
         start = int(data["train_seed_start"] if train else data["val_seed_start"])
-        if start + steps * 8 >= TEST_SEED_START and train:
-            raise ValueError("training seeds would reach the synthetic test seeds (>= 1e6)")
+        end = start + steps * 8   # up to 8 ranks, each on its own seeds
+        if train and start < TEST_SEED_END and end > TEST_SEED_START:
+            raise ValueError(f"training seeds [{start}, {end}) would reach the synthetic test seeds "
+                             f"[{TEST_SEED_START}, {TEST_SEED_END})")
         simulator = _simulator(kind, start, tuple(data["overlap_range"]), **_simulator_options(data))
     if source == "simulator":
         raw = simulator
