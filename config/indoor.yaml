@@ -101,6 +101,6 @@ baselines:                         # classical methods of --method and --baselin
     voxel_size: 0.05
   kiss_matcher:
     voxel_size: 0.05
-time_budget_s: 1.5                 # seconds per pair, heading search included: no candidate is added once spent (null: no limit)
+time_budget_s: 1.5                 # s per pair, search included; the classical candidate runs even if the first estimate spent it (null: none)
 protocol: 3dmatch                  # the success criterion p_correct estimates: RMSE < 0.2 m
 min_p_correct: null                 # default gate: accept when p_correct >= this (null: the value stored with the calibration)

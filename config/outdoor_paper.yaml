@@ -102,6 +102,6 @@ baselines:                         # classical methods of --method and --baselin
     voxel_size: 0.5
   kiss_matcher:
     voxel_size: 0.3                # the KISS-Matcher authors' setting for LiDAR scans
-time_budget_s: 4.5                 # seconds per pair, heading search included: no candidate is added once spent (null: no limit)
+time_budget_s: 4.5                 # s per pair, search included; the classical candidate runs even if the first estimate spent it (null: none)
 protocol: kitti                    # the success criterion p_correct estimates: RRE < 5 deg and RTE < 2 m
 min_p_correct: null                 # default gate: accept when p_correct >= this (null: the value stored with the calibration)
