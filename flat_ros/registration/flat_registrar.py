@@ -205,7 +205,7 @@ class FlatRegistrar:
 
     def _pyramid(self, points: np.ndarray) -> Pyramid:
         pre = self.cfg["preprocessing"]
-        pyramid = build_pyramid(points, float(pre["voxel_size"]), int(pre["num_stages"]),
+        pyramid = build_pyramid(points, self.voxel_size, int(pre["num_stages"]),
                                 float(pre["radius_factor"]), list(pre["neighbor_limits"]))
         return pyramid.to(self.torch_device)
 
@@ -214,7 +214,7 @@ class FlatRegistrar:
         views), capped, and checked for enough points."""
         pre = self.cfg["preprocessing"]
         crop = pre.get("range_crop")
-        cloud = preprocess_cloud(points, float(pre["voxel_size"]) / scale, None, tuple(crop) if crop else None,
+        cloud = preprocess_cloud(points, self.voxel_size / scale, None, tuple(crop) if crop else None,
                                  seed=self.seed)
         cap = pre.get("max_points")
         if cap and cloud.shape[0] > int(cap):
