@@ -16,7 +16,8 @@ from flat_ros.geometry.transforms import (apply_transform, axis_angle_to_matrix,
 from flat_ros.registration.estimation import estimate_transform, sequential_estimates
 from flat_ros.registration.lgr import local_to_global
 from flat_ros.registration.procrustes import weighted_procrustes
-from flat_ros.registration.ransac import ransac_correspondences, samples_needed, seeded_ransac_correspondences
+from flat_ros.registration.ransac import (EDGE_LENGTH_RATIO, _distinct_triples, _edges_agree, _residuals,
+                                          ransac_correspondences, samples_needed, seeded_ransac_correspondences)
 from flat_ros.registration.refine import gauss_newton_covariance, refine
 from flat_ros.registration.result import COVARIANCE_CAP, COVARIANCE_FLOOR, Correspondences
 
@@ -175,6 +176,29 @@ def test_seeded_ransac_is_a_function_of_its_input_and_seed():
     np.testing.assert_array_equal(inl_a, inl_b)
     distinct = {np.round(estimate, 9).tobytes() for seed in (1, 2, 3) for estimate, _ in runs[seed]}
     assert len(distinct | {np.round(T_a, 9).tobytes()}) > 1           # other seeds, other samples
+
+
+def test_seeded_ransac_edge_check_prunes_only_samples_the_distance_check_rejects():
+    # 20 000 samples of matches with a quarter inliers (noise near the threshold) and near-miss outliers: every sample
+    # whose Procrustes fit puts its 3 points within the distance, and that passes open3d's edge ratio, passes the edge
+    # check; and the check does prune samples (those whose edges differ by 2 x distance or more)
+    rng = np.random.default_rng(12)
+    T = _random_transform(rng)
+    source = rng.uniform(-1.5, 1.5, size=(800, 3))
+    target = apply_transform(T, source) + rng.normal(scale=0.03, size=(800, 3))
+    target[200:] += rng.normal(scale=0.08, size=(600, 3))
+    samples = _distinct_triples(np.random.default_rng(0), 800, 20000)
+    sample_source, sample_target = source[samples], target[samples]
+    distance = 0.05
+    fits = weighted_procrustes(torch.from_numpy(sample_source), torch.from_numpy(sample_target)).numpy()
+    within = _residuals(fits, sample_source, sample_target).max(axis=1) < distance
+    lengths = [np.linalg.norm(points - points[:, [1, 2, 0]], axis=2) for points in (sample_source, sample_target)]
+    ratio_ok = ((lengths[0] >= EDGE_LENGTH_RATIO * lengths[1]) & (lengths[1] >= EDGE_LENGTH_RATIO * lengths[0])).all(1)
+    agree = _edges_agree(sample_source, sample_target, distance)
+    assert (within & ratio_ok).sum() > 100
+    assert agree[within & ratio_ok].all()
+    assert not agree[ratio_ok & ~within].all()
+    assert not agree[~ratio_ok].any()
 
 
 def test_seeded_ransac_refits_its_winner_on_the_inliers():

@@ -220,7 +220,7 @@ class FitScorer:
         if not len(self.source):
             return 0.0
         radius = self.radius if radius is None else float(radius)
-        distance, _ = self.tree.query(apply_transform(T, self.source), k=1, distance_upper_bound=radius)
+        distance, _ = self.tree.query(apply_transform(T, self.source), k=1, distance_upper_bound=radius, workers=-1)
         return float(np.mean(distance < radius))
 
 

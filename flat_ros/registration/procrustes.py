@@ -14,6 +14,8 @@ import torch
 
 #: Total weight below which a problem has no data and the identity is returned.
 MIN_TOTAL_WEIGHT = 1e-9
+#: The last row of a rigid transform.
+_HOMOGENEOUS_ROW = torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)
 
 
 def weighted_procrustes(source: torch.Tensor, target: torch.Tensor,
@@ -32,37 +34,39 @@ def weighted_procrustes(source: torch.Tensor, target: torch.Tensor,
                          f"{tuple(source.shape)} and {tuple(target.shape)}")
     src = source.to(torch.float64)
     tgt = target.to(torch.float64)
-    if weights is None:
-        w = torch.ones(src.shape[:2], dtype=torch.float64, device=src.device)
+    if not (torch.isfinite(src).all() and torch.isfinite(tgt).all()):
+        raise ValueError("weighted_procrustes got NaN or infinite points or weights")
+    if weights is None and src.shape[1]:   # equal weights: plain means, and every problem has data (fewer ops:
+        src_centre, tgt_centre = src.mean(dim=1), tgt.mean(dim=1)       # RANSAC fits its samples by the thousand)
+        cross = torch.bmm((src - src_centre[:, None]).transpose(1, 2), tgt - tgt_centre[:, None])
+        has_data = None
     else:
+        if weights is None:
+            weights = torch.ones(src.shape[:2], dtype=torch.float64, device=src.device)
         if tuple(weights.shape) != tuple(src.shape[:2]):
             raise ValueError(f"weights must have shape {tuple(src.shape[:2])}, got {tuple(weights.shape)}")
         w = weights.to(torch.float64)
-    if not (torch.isfinite(src).all() and torch.isfinite(tgt).all() and torch.isfinite(w).all()):
-        raise ValueError("weighted_procrustes got NaN or infinite points or weights")
-    if (w < 0).any():
-        raise ValueError("weighted_procrustes needs non-negative weights")
-
-    total = w.sum(dim=1, keepdim=True)
-    has_data = total[:, 0] > MIN_TOTAL_WEIGHT
-    w = w / total.clamp(min=MIN_TOTAL_WEIGHT)
-    src_centre = (w[:, :, None] * src).sum(dim=1)
-    tgt_centre = (w[:, :, None] * tgt).sum(dim=1)
-    src_c = src - src_centre[:, None]
-    tgt_c = tgt - tgt_centre[:, None]
-    cross = torch.bmm((w[:, :, None] * src_c).transpose(1, 2), tgt_c)
+        if not torch.isfinite(w).all():
+            raise ValueError("weighted_procrustes got NaN or infinite points or weights")
+        if (w < 0).any():
+            raise ValueError("weighted_procrustes needs non-negative weights")
+        total = w.sum(dim=1, keepdim=True)
+        has_data = total[:, 0] > MIN_TOTAL_WEIGHT
+        w = w / total.clamp(min=MIN_TOTAL_WEIGHT)
+        src_centre = (w[:, :, None] * src).sum(dim=1)
+        tgt_centre = (w[:, :, None] * tgt).sum(dim=1)
+        cross = torch.bmm((w[:, :, None] * (src - src_centre[:, None])).transpose(1, 2), tgt - tgt_centre[:, None])
     u, _, vh = torch.linalg.svd(cross)
     v = vh.transpose(1, 2)
-    sign = _det3(v @ u.transpose(1, 2))
-    fix = torch.diag_embed(torch.stack([torch.ones_like(sign), torch.ones_like(sign), sign], dim=1))
-    rotation = v @ fix @ u.transpose(1, 2)
+    v = torch.cat([v[:, :, :2], v[:, :, 2:] * _det3(v @ u.transpose(1, 2))[:, None, None]], dim=2)
+    rotation = v @ u.transpose(1, 2)     # reflections fixed: the last singular direction flipped where det < 0
     translation = tgt_centre - torch.einsum("bij,bj->bi", rotation, src_centre)
 
-    transform = torch.eye(4, dtype=torch.float64, device=src.device).repeat(src.shape[0], 1, 1)
-    transform[:, :3, :3] = rotation
-    transform[:, :3, 3] = translation
-    identity = torch.eye(4, dtype=torch.float64, device=src.device).expand_as(transform)
-    transform = torch.where(has_data[:, None, None], transform, identity)
+    transform = torch.cat([torch.cat([rotation, translation[:, :, None]], dim=2),
+                           _HOMOGENEOUS_ROW.to(src.device).expand(src.shape[0], 1, 4)], dim=1)
+    if has_data is not None:
+        identity = torch.eye(4, dtype=torch.float64, device=src.device).expand_as(transform)
+        transform = torch.where(has_data[:, None, None], transform, identity)
     return transform[0] if unbatched else transform
 
 

@@ -46,6 +46,9 @@ SEEDED_FIRST_BATCH = 64
 SEEDED_MAX_BATCH = 1024
 #: Residuals (hypotheses x correspondences) evaluated at once when scoring a batch: about 50 MB of float64.
 SCORE_ENTRIES = 2_000_000
+#: Rounding slack (m) of the edge-length form of the distance check (:func:`_edges_agree`): never prunes a sample
+#: the check itself would keep.
+LENGTH_SLACK = 1e-9
 #: Least-squares refits of the seeded RANSAC's winner on its inliers, each kept only if it lowers the MSAC cost.
 LOCAL_ROUNDS = 5
 
@@ -106,11 +109,13 @@ def _best_hypothesis(source: np.ndarray, target: np.ndarray, samples: np.ndarray
                      ) -> tuple[np.ndarray, float] | None:
     """The transform of the samples that pass both checks with the lowest MSAC cost over all correspondences (the
     first of equals), and that cost; None when no sample passes."""
-    samples = samples[_edges_agree(source, target, samples)]
-    if not len(samples):
+    sample_source, sample_target = source[samples], target[samples]
+    agree = _edges_agree(sample_source, sample_target, distance)
+    if not agree.any():
         return None
-    transforms = weighted_procrustes(torch.from_numpy(source[samples]), torch.from_numpy(target[samples])).numpy()
-    transforms = transforms[_residuals(transforms, source[samples], target[samples]).max(axis=1) < distance]
+    sample_source, sample_target = sample_source[agree], sample_target[agree]
+    transforms = weighted_procrustes(torch.from_numpy(sample_source), torch.from_numpy(sample_target)).numpy()
+    transforms = transforms[_residuals(transforms, sample_source, sample_target).max(axis=1) < distance]
     if not len(transforms):
         return None
     rows = max(1, SCORE_ENTRIES // len(source))        # hypotheses scored per step: bounded memory for large n
@@ -146,14 +151,21 @@ def _distinct_triples(rng: np.random.Generator, n: int, count: int) -> np.ndarra
     return np.stack([first, second, third], axis=1)
 
 
-def _edges_agree(source: np.ndarray, target: np.ndarray, samples: np.ndarray) -> np.ndarray:
-    """Samples whose three source edges are each within the edge-length ratio of the target edge."""
-    keep = np.ones(len(samples), dtype=bool)
-    for a, b in ((0, 1), (1, 2), (2, 0)):
-        d_src = np.linalg.norm(source[samples[:, a]] - source[samples[:, b]], axis=1)
-        d_tgt = np.linalg.norm(target[samples[:, a]] - target[samples[:, b]], axis=1)
-        keep &= (d_src >= EDGE_LENGTH_RATIO * d_tgt) & (d_tgt >= EDGE_LENGTH_RATIO * d_src)
-    return keep
+#: The edges of a sample's triangle, corner i to corner _NEXT_CORNER[i].
+_NEXT_CORNER = np.array([1, 2, 0])
+
+
+def _edges_agree(sample_source: np.ndarray, sample_target: np.ndarray, distance: float) -> np.ndarray:
+    """Which samples (B, 3, 3: the 3 source or target points of each) have each source edge within the edge-length
+    ratio of its target edge, and within ``2 * distance`` of it. The second test is the distance check's own
+    necessary condition, not a new one: a rigid map that puts both ends of an edge within ``distance`` of their
+    partners changes its length by less than twice that. It prunes before the Procrustes fits (the SVDs are most
+    of a batch's time) exactly the samples that check would reject."""
+    d_src = np.sqrt(np.square(sample_source - sample_source[:, _NEXT_CORNER]).sum(axis=2))
+    d_tgt = np.sqrt(np.square(sample_target - sample_target[:, _NEXT_CORNER]).sum(axis=2))
+    agree = ((d_src >= EDGE_LENGTH_RATIO * d_tgt) & (d_tgt >= EDGE_LENGTH_RATIO * d_src)
+             & (np.abs(d_src - d_tgt) < 2.0 * distance + LENGTH_SLACK))
+    return agree.all(axis=1)
 
 
 def _residuals(transforms: np.ndarray, source: np.ndarray, target: np.ndarray) -> np.ndarray:

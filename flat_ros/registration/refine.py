@@ -105,7 +105,7 @@ class _NearestTargets:
 
     def __init__(self, tree: cKDTree, source: np.ndarray, T: np.ndarray, reach: float) -> None:
         self.moved = apply_transform(T, source)
-        self.distance, self.index = tree.query(self.moved, k=1, distance_upper_bound=reach)
+        self.distance, self.index = tree.query(self.moved, k=1, distance_upper_bound=reach, workers=-1)
 
     def fraction_within(self, radius: float) -> float:
         """Fraction of source points with a target point closer than ``radius`` (at most the reach)."""
