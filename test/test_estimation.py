@@ -197,8 +197,16 @@ def test_seeded_ransac_edge_check_prunes_only_samples_the_distance_check_rejects
     agree = _edges_agree(sample_source, sample_target, distance)
     assert (within & ratio_ok).sum() > 100
     assert agree[within & ratio_ok].all()
-    assert not agree[ratio_ok & ~within].all()
+    assert (~agree[ratio_ok & ~within]).mean() > 0.5
     assert not agree[~ratio_ok].any()
+    # at the boundary: corners 0 and 1 pushed apart by delta each fit with residuals (delta, delta, 0), so the edge
+    # between them is 2 x delta longer; kept just inside the distance, pruned just beyond it
+    triangle = np.array([[[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.8, 0.0]]])
+    for delta, kept in ((distance - 1e-12, True), (distance + 1e-6, False)):
+        pushed = triangle + np.array([[[-delta, 0.0, 0.0], [delta, 0.0, 0.0], [0.0, 0.0, 0.0]]])
+        fit = weighted_procrustes(torch.from_numpy(triangle), torch.from_numpy(pushed)).numpy()
+        assert bool((_residuals(fit, triangle, pushed).max(axis=1) < distance)[0]) == kept
+        assert bool(_edges_agree(triangle, pushed, distance)[0]) == kept
 
 
 def test_seeded_ransac_refits_its_winner_on_the_inliers():

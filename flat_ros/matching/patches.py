@@ -33,7 +33,7 @@ def group_points(fine_points: torch.Tensor | np.ndarray, superpoints: torch.Tens
     num_fine, num_nodes, k = fine.shape[0], nodes.shape[0], int(num_points_in_patch)
     indices = np.full((num_nodes, k), num_fine, dtype=np.int64)
     if num_fine:
-        distance, owner = cKDTree(nodes).query(fine, k=1, workers=-1)
+        distance, owner = cKDTree(nodes).query(fine, k=1)
         order = np.lexsort((distance, owner))  # by owner, then nearest first
         owner_sorted = owner[order]
         group_start = np.searchsorted(owner_sorted, owner_sorted, side="left")

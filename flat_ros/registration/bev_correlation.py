@@ -163,6 +163,6 @@ def bev_candidates(source: np.ndarray, target: np.ndarray, cell: float, yaw_step
 def support(source: np.ndarray, target: cKDTree, T: np.ndarray, radius: float) -> Correspondences:
     """The source points within ``radius`` of a target point under ``T`` (``target``: the target's KD-tree, built
     once per pair), paired with those target points: the matches a candidate rests on."""
-    distance, index = target.query(apply_transform(T, source), k=1, distance_upper_bound=radius, workers=-1)
+    distance, index = target.query(apply_transform(T, source), k=1, distance_upper_bound=radius)
     near = distance < radius
     return Correspondences(source[near], np.asarray(target.data)[index[near]], 1.0 - distance[near] / radius)

@@ -64,6 +64,7 @@ from flat_ros.registration.bev_correlation import BevCorrelation
 from flat_ros.registration.room_axes import KEY as ROOM_AXES_KEY
 from flat_ros.registration.room_axes import RoomAxes
 from flat_ros.geometry.transforms import apply_transform
+from flat_ros.utils.concurrency import usable_cores
 
 SECTION = "heading_search"
 #: The preset key of the latency budget per pair (seconds, search included).
@@ -220,7 +221,8 @@ class FitScorer:
         if not len(self.source):
             return 0.0
         radius = self.radius if radius is None else float(radius)
-        distance, _ = self.tree.query(apply_transform(T, self.source), k=1, distance_upper_bound=radius, workers=-1)
+        distance, _ = self.tree.query(apply_transform(T, self.source), k=1, distance_upper_bound=radius,
+                                      workers=usable_cores())
         return float(np.mean(distance < radius))
 
 

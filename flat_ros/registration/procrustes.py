@@ -14,8 +14,6 @@ import torch
 
 #: Total weight below which a problem has no data and the identity is returned.
 MIN_TOTAL_WEIGHT = 1e-9
-#: The last row of a rigid transform.
-_HOMOGENEOUS_ROW = torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)
 
 
 def weighted_procrustes(source: torch.Tensor, target: torch.Tensor,
@@ -36,10 +34,11 @@ def weighted_procrustes(source: torch.Tensor, target: torch.Tensor,
     tgt = target.to(torch.float64)
     if not (torch.isfinite(src).all() and torch.isfinite(tgt).all()):
         raise ValueError("weighted_procrustes got NaN or infinite points or weights")
-    if weights is None and src.shape[1]:   # equal weights: plain means, and every problem has data (fewer ops:
-        src_centre, tgt_centre = src.mean(dim=1), tgt.mean(dim=1)       # RANSAC fits its samples by the thousand)
+    # equal weights: plain means, and every problem has data (fewer ops: RANSAC fits its samples by the thousand)
+    if weights is None and src.shape[1]:
+        src_centre, tgt_centre = src.mean(dim=1), tgt.mean(dim=1)
         cross = torch.bmm((src - src_centre[:, None]).transpose(1, 2), tgt - tgt_centre[:, None])
-        has_data = None
+        has_data = None                  # no problem without data: no identity to substitute
     else:
         if weights is None:
             weights = torch.ones(src.shape[:2], dtype=torch.float64, device=src.device)
@@ -62,8 +61,9 @@ def weighted_procrustes(source: torch.Tensor, target: torch.Tensor,
     rotation = v @ u.transpose(1, 2)     # reflections fixed: the last singular direction flipped where det < 0
     translation = tgt_centre - torch.einsum("bij,bj->bi", rotation, src_centre)
 
-    transform = torch.cat([torch.cat([rotation, translation[:, :, None]], dim=2),
-                           _HOMOGENEOUS_ROW.to(src.device).expand(src.shape[0], 1, 4)], dim=1)
+    last_row = rotation.new_zeros(src.shape[0], 1, 4)
+    last_row[:, :, 3] = 1.0
+    transform = torch.cat([torch.cat([rotation, translation[:, :, None]], dim=2), last_row], dim=1)
     if has_data is not None:
         identity = torch.eye(4, dtype=torch.float64, device=src.device).expand_as(transform)
         transform = torch.where(has_data[:, None, None], transform, identity)

@@ -46,8 +46,8 @@ SEEDED_FIRST_BATCH = 64
 SEEDED_MAX_BATCH = 1024
 #: Residuals (hypotheses x correspondences) evaluated at once when scoring a batch: about 50 MB of float64.
 SCORE_ENTRIES = 2_000_000
-#: Rounding slack (m) of the edge-length form of the distance check (:func:`_edges_agree`): never prunes a sample
-#: the check itself would keep.
+#: Rounding slack (m, absolute) of the edge-length form of the distance check (:func:`_edges_agree`), so that it
+#: never prunes a sample the check itself would keep: ample for float64 coordinates up to about 1e5 m.
 LENGTH_SLACK = 1e-9
 #: Least-squares refits of the seeded RANSAC's winner on its inliers, each kept only if it lowers the MSAC cost.
 LOCAL_ROUNDS = 5
@@ -157,10 +157,11 @@ _NEXT_CORNER = np.array([1, 2, 0])
 
 def _edges_agree(sample_source: np.ndarray, sample_target: np.ndarray, distance: float) -> np.ndarray:
     """Which samples (B, 3, 3: the 3 source or target points of each) have each source edge within the edge-length
-    ratio of its target edge, and within ``2 * distance`` of it. The second test is the distance check's own
-    necessary condition, not a new one: a rigid map that puts both ends of an edge within ``distance`` of their
-    partners changes its length by less than twice that. It prunes before the Procrustes fits (the SVDs are most
-    of a batch's time) exactly the samples that check would reject."""
+    ratio of its target edge, and within ``2 * distance`` of it in length. The second test is a necessary
+    condition of the distance check, not a new one: a rigid map keeps the source edge's length, and puts both of
+    its ends within ``distance`` of their partners only if the target edge's length differs from it by less than
+    ``2 * distance`` (triangle inequality). It prunes before the Procrustes fits (the SVDs are most of a batch's
+    time) only samples that check would reject."""
     d_src = np.sqrt(np.square(sample_source - sample_source[:, _NEXT_CORNER]).sum(axis=2))
     d_tgt = np.sqrt(np.square(sample_target - sample_target[:, _NEXT_CORNER]).sum(axis=2))
     agree = ((d_src >= EDGE_LENGTH_RATIO * d_tgt) & (d_tgt >= EDGE_LENGTH_RATIO * d_src)

@@ -47,6 +47,7 @@ from flat_ros.geometry.transforms import (apply_transform, invert_transform, is_
                                           translation_error)
 from flat_ros.registration.result import COVARIANCE_CAP, COVARIANCE_FLOOR, RefinementInfo
 from flat_ros.registration.validation import clean_cloud
+from flat_ros.utils.concurrency import usable_cores
 
 o3reg = o3d.pipelines.registration
 
@@ -105,7 +106,7 @@ class _NearestTargets:
 
     def __init__(self, tree: cKDTree, source: np.ndarray, T: np.ndarray, reach: float) -> None:
         self.moved = apply_transform(T, source)
-        self.distance, self.index = tree.query(self.moved, k=1, distance_upper_bound=reach, workers=-1)
+        self.distance, self.index = tree.query(self.moved, k=1, distance_upper_bound=reach, workers=usable_cores())
 
     def fraction_within(self, radius: float) -> float:
         """Fraction of source points with a target point closer than ``radius`` (at most the reach)."""
