@@ -129,6 +129,12 @@ def test_a_calibration_for_other_weights_is_used_with_a_warning(tmp_path):
     assert registrar.calibration_warning == warning and registrar.min_p_correct == other.min_p_correct
 
 
+def test_a_refinement_other_than_the_presets_is_flagged_as_uncalibrated():
+    assert FlatRegistrar("indoor").calibration_warning == ""
+    warning = FlatRegistrar("indoor", refine="none").calibration_warning
+    assert "refined by the preset's 'open3d'" in warning and "not calibrated" in warning
+
+
 def test_a_right_answer_scores_above_an_unrelated_pair():
     """Shipped indoor weights and calibration: a simulator pair it registers gets a higher p_correct than a pair
     whose clouds come from two different rooms, which the default gate rejects."""

@@ -48,6 +48,8 @@ def test_non_finite_points_are_dropped(tmp_path):
     np.save(tmp_path / "nan.npy", np.full((4, 3), np.nan))
     with pytest.raises(ValueError, match="no point with finite coordinates"):
         load_cloud(tmp_path / "nan.npy")
+    np.testing.assert_array_equal(load_cloud(tmp_path / "c.npy", keep_non_finite=True), values)
+    assert np.isnan(load_cloud(tmp_path / "nan.npy", keep_non_finite=True)).all()
 
 
 def test_pth_needs_trust_and_then_loads_arrays_and_tensors(tmp_path, points):
@@ -98,8 +100,9 @@ def test_empty_file(tmp_path, suffix):
         load_cloud(tmp_path / f"empty{suffix}", trusted=True)
 
 
-@pytest.mark.parametrize("suffix, message", [(".npy", "not a readable .npy"), (".ply", "open3d read no points"),
-                                             (".pcd", "open3d read no points"), (".pth", "not a readable .pth")])
+@pytest.mark.parametrize("suffix, message", [(".npy", "not a .npy file \\(no .npy header"),
+                                             (".ply", "open3d read no points"), (".pcd", "open3d read no points"),
+                                             (".pth", "not a readable .pth")])
 def test_garbage_content(tmp_path, suffix, message):
     (tmp_path / f"junk{suffix}").write_bytes(b"this is not a point cloud\n" * 4)
     with pytest.raises(ValueError, match=message):
@@ -118,8 +121,9 @@ def test_wrong_shapes_and_dtypes(tmp_path):
         load_cloud(tmp_path / "four.npy")
     with pytest.raises(ValueError, match="expected numeric points"):
         load_cloud(tmp_path / "text.npy")
-    with pytest.raises(ValueError, match="not a readable .npy"):
+    with pytest.raises(ValueError, match="holds Python objects.*never unpickled") as refused:
         load_cloud(tmp_path / "objects.npy")
+    assert "allow_pickle" not in str(refused.value)
     with pytest.raises(ValueError, match="20 bytes is not a whole number of 16-byte KITTI records"):
         load_cloud(tmp_path / "short.bin")
 

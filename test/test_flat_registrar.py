@@ -111,9 +111,11 @@ def test_same_input_and_seed_give_identical_results(registrar, sim_pair):
         np.testing.assert_array_equal(other.inlier_mask, first.inlier_mask)
 
 
-def test_untrained_model_says_so(registrar, sim_pair, caplog):
+def test_untrained_model_says_so_and_is_never_accepted(registrar, sim_pair, caplog):
     assert not registrar.trained
-    assert UNTRAINED_WARNING in registrar.register(sim_pair.source, sim_pair.target).warnings
+    result = registrar.register(sim_pair.source, sim_pair.target)
+    assert UNTRAINED_WARNING in result.warnings
+    assert result.success and result.p_correct is None and not result.accepted   # no calibration, still rejected
     assert UNTRAINED_WARNING in registrar.register(np.zeros((0, 3)), sim_pair.target).warnings
     with caplog.at_level(logging.WARNING, logger="flat_ros.registration.flat_registrar"):
         small_registrar()
@@ -164,11 +166,13 @@ def test_cloud_spanning_too_many_superpoints_fails_instead_of_exhausting_memory(
     assert "encoder" not in result.timings                # refused before any network work
 
 
-def test_partly_invalid_cloud_keeps_its_finite_points(registrar, sim_pair):
+def test_partly_invalid_cloud_keeps_its_finite_points_and_counts_the_rest(registrar, sim_pair):
     source = np.r_[sim_pair.source, np.full((50, 3), np.nan), np.full((5, 3), -np.inf)]
     result = registrar.register(source, sim_pair.target)
     assert_valid(result)
     assert result.num_source_points == len(sim_pair.source)
+    assert f"source cloud: 55 of its {len(source)} points are not finite" in " ".join(result.warnings)
+    assert not any("target cloud:" in warning for warning in result.warnings)
 
 
 def test_huge_cloud_is_capped_and_says_so(registrar, sim_pair):

@@ -105,6 +105,23 @@ def test_register_json_reports_the_budget_p_correct_and_the_verdict(doubtful_pai
     assert bad.returncode == 2 and "--time-budget" in bad.stderr
 
 
+def test_register_json_counts_non_finite_points_and_fails_a_cloud_without_finite_ones(doubtful_pair, tmp_path):
+    source = doubtful_pair.source.astype(np.float32)
+    np.save(tmp_path / "target.npy", doubtful_pair.target.astype(np.float32))
+    np.save(tmp_path / "holes.npy", np.r_[source, np.full((40, 3), np.nan, dtype=np.float32)])
+    np.save(tmp_path / "nan.npy", np.full((500, 3), np.nan, dtype=np.float32))
+    runs = {}
+    for name in ("holes", "nan"):
+        runs[name] = subprocess.run([sys.executable, "-m", "flat_ros.cli", "register", str(tmp_path / f"{name}.npy"),
+                                     str(tmp_path / "target.npy"), "--preset", "outdoor", "--time-budget", "0",
+                                     "--json"], capture_output=True, text=True, timeout=300, check=False)
+    holes = json.loads(runs["holes"].stdout.strip().splitlines()[-1])
+    assert any(f"40 of its {len(source) + 40} points are not finite" in warning for warning in holes["warnings"])
+    failed = json.loads(runs["nan"].stdout.strip().splitlines()[-1])
+    assert runs["nan"].returncode == 1 and failed["status"] == "failed" and not failed["accepted"]
+    assert "no finite points" in failed["reason"]
+
+
 def test_the_classical_candidate_sees_capped_clouds():
     """KISS-Matcher gets at most refinement.max_points of a huge cloud (the same seeded subset every call)."""
     registrar = FlatRegistrar("outdoor", use_calibration=False,

@@ -56,8 +56,9 @@ def run(args: argparse.Namespace) -> int:
     """Load both clouds, register, print; exit 0 when registration succeeded, 1 when it failed."""
     if args.json:
         logging.disable(logging.WARNING)  # keep stdout machine-readable; warnings travel in the JSON
-    source = load_cloud(args.source, trusted=args.trusted)
-    target = load_cloud(args.target, trusted=args.trusted)
+    # non-finite rows reach the registrar, which counts them in the result (or fails the pair when none is left)
+    source = load_cloud(args.source, trusted=args.trusted, keep_non_finite=True)
+    target = load_cloud(args.target, trusted=args.trusted, keep_non_finite=True)
     options = {} if args.method != "flat" or args.time_budget == "preset" else {"time_budget_s": args.time_budget}
     registrar = build_registrar(args.method, preset=args.preset, weights=args.weights, device=args.device,
                                 refine=args.refine, **options)

@@ -19,11 +19,14 @@ SAVE_SUFFIXES = (".npy", ".bin") + OPEN3D_SUFFIXES
 _KITTI_RECORD = np.dtype("<f4")  # x y z intensity, 4 values per point
 
 
-def load_cloud(path: str | Path, trusted: bool = False) -> np.ndarray:
+def load_cloud(path: str | Path, trusted: bool = False, keep_non_finite: bool = False) -> np.ndarray:
     """Read the points of ``path`` as an ``(N, 3)`` float64 array (N >= 1, all finite).
 
     Raises ``FileNotFoundError`` when the file does not exist and ``ValueError`` for an unknown extension, an
     empty or unreadable file, a wrong shape or dtype, a ``.pth`` without ``trusted=True``, or no finite point.
+    ``keep_non_finite``: keep the rows with a NaN or infinite coordinate, and a cloud with no finite point at all,
+    for a registrar to count and drop (``flat-ros register``: its result then says how many were dropped, or that
+    none was left, instead of the command stopping with an error).
     """
     path = Path(path)
     suffix = path.suffix.lower()
@@ -38,7 +41,7 @@ def load_cloud(path: str | Path, trusted: bool = False) -> np.ndarray:
         raise ValueError(f"{path}: the file is empty")
     readers = {".npy": _read_npy, ".bin": _read_kitti_bin, ".pth": _read_pth}
     points = readers.get(suffix, _read_open3d)(path)
-    return _finite_xyz(points, path)
+    return _finite_xyz(points, path, drop=not keep_non_finite)
 
 
 def save_cloud(path: str | Path, points: np.ndarray) -> None:
@@ -68,11 +71,22 @@ def save_cloud(path: str | Path, points: np.ndarray) -> None:
         _write_open3d(path, points)
 
 
+#: The first bytes of every ``.npy`` file.
+NPY_MAGIC = b"\x93NUMPY"
+
+
 def _read_npy(path: Path) -> np.ndarray:
-    """Read an ``.npy`` array, refusing object arrays (they would need unpickling)."""
+    """Read an ``.npy`` array, refusing object arrays (they would need unpickling). numpy reads a file without the
+    ``.npy`` header as a pickle and suggests ``allow_pickle``: this says what the file is not instead."""
+    with path.open("rb") as handle:
+        if handle.read(len(NPY_MAGIC)) != NPY_MAGIC:
+            raise ValueError(f"{path}: not a .npy file (no .npy header; numpy.save writes one)")
     try:
         return np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError) as error:
+        if "pickle" in str(error):
+            raise ValueError(f"{path}: holds Python objects, not an array of numbers; objects are never "
+                             "unpickled") from None
         raise ValueError(f"{path}: not a readable .npy array of numbers ({error})") from None
 
 
@@ -141,13 +155,15 @@ def _write_open3d(path: Path, points: np.ndarray) -> None:
         raise ValueError(f"{path}: open3d could not write the file")
 
 
-def _finite_xyz(points: np.ndarray, path: Path) -> np.ndarray:
-    """Check shape and dtype, drop points with a non-finite coordinate, and insist on at least one point."""
+def _finite_xyz(points: np.ndarray, path: Path, drop: bool = True) -> np.ndarray:
+    """Check shape and dtype; with ``drop``, drop points with a non-finite coordinate and insist on at least one."""
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"{path}: expected an (N, 3) array of points, got shape {points.shape}")
     if points.dtype.kind not in "iuf":
         raise ValueError(f"{path}: expected numeric points, got dtype {points.dtype}")
     points = points.astype(np.float64)
+    if not drop:
+        return points
     points = points[np.isfinite(points).all(axis=1)]
     if points.shape[0] == 0:
         raise ValueError(f"{path}: the file holds no point with finite coordinates")

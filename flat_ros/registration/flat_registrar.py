@@ -147,8 +147,9 @@ class FlatRegistrar:
         self.cfg = load_config(preset, overrides)
         self.time_budget_s = (time_budget_from_config(self.cfg) if time_budget_s == "preset"
                               else checked_time_budget(time_budget_s))
+        preset_refine = str(config_value(self.cfg["refinement"], "refinement", "method"))
         if refine is None:
-            refine = str(config_value(self.cfg["refinement"], "refinement", "method"))
+            refine = preset_refine
         if refine not in REFINE_METHODS:
             raise ValueError(f"unknown refinement '{refine}'; choose one of {', '.join(REFINE_METHODS)}")
         self.refine_method = refine
@@ -186,6 +187,11 @@ class FlatRegistrar:
             mismatch = (f"the calibration's fits counted {counted[self.calibration.steep_surfaces]}, this preset's "
                         f"count {counted[self.heading_search.steep_surfaces]} (heading_search.steep_surfaces): "
                         "p_correct may be off; refit with flat-ros calibrate")
+            self.calibration_warning = "; ".join(w for w in (self.calibration_warning, mismatch) if w)
+        if self.calibration is not None and refine != preset_refine:
+            mismatch = (f"the calibration was fitted on answers refined by the preset's '{preset_refine}', these are "
+                        f"refined by '{refine}': p_correct is not calibrated for them and the gate may reject right "
+                        "answers")
             self.calibration_warning = "; ".join(w for w in (self.calibration_warning, mismatch) if w)
         if self.calibration_warning:
             LOG.warning("flat_ros: %s", self.calibration_warning)
@@ -229,6 +235,9 @@ class FlatRegistrar:
         """One input cloud validated, voxelised and turned into its pyramid, exactly as ``register`` prepares it:
         (cleaned cloud, pyramid on the registrar's device); notes such as a point cap go to ``warnings``."""
         cloud = clean_cloud(points, name, int(self.cfg["preprocessing"]["min_points"]))
+        if len(cloud) < _num_rows(points):
+            warnings.append(f"{name} cloud: {_num_rows(points) - len(cloud)} of its {_num_rows(points)} points are "
+                            "not finite (NaN or infinite) and were dropped")
         kind = degeneracy(cloud)
         if kind:
             raise InvalidCloudError("degenerate", f"{name} cloud is degenerate ({kind}): the relative pose is not "
@@ -641,8 +650,9 @@ class FlatRegistrar:
             if self.calibration_warning:
                 result.warnings.append(self.calibration_warning)
         result.min_p_correct = self.min_p_correct
-        result.accepted = result.success and (result.p_correct is None or self.min_p_correct is None
-                                              or result.p_correct >= self.min_p_correct)
+        # an untrained network's answers are never accepted; without a calibration or a gate, every success is
+        result.accepted = result.success and self.trained and (result.p_correct is None or self.min_p_correct is None
+                                                               or result.p_correct >= self.min_p_correct)
         result.time_budget_s = self.time_budget_s
         result.heading_search = None if progress is None else progress.as_dict()
         return result

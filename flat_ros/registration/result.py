@@ -92,7 +92,8 @@ class RegistrationResult:
     registration whose answer was kept; None when it did not run). ``p_correct`` is the calibrated probability that the
     answer meets the preset's success criterion (:mod:`flat_ros.registration.calibration`; 0 for a failure, None
     when the registrar has no calibration), ``evidence`` the features it was computed from, and ``accepted`` the
-    verdict of the default gate: success and ``p_correct >= min_p_correct`` (success alone without a calibration).
+    verdict of the default gate: success and ``p_correct >= min_p_correct`` (success alone without a calibration;
+    never for an untrained network).
     """
 
     T_target_source: np.ndarray
