@@ -167,3 +167,13 @@ def test_loop_check_by_the_radius_policy(loop_drive, tmp_path):
         assert np.linalg.norm(relative_transform(sim.poses[t], sim.poses[s])[:3, 3]) <= 3.0
         assert (stamps[s] - stamps[t]) * 1e-9 >= 5.0
         assert decision["accepted"] == (decision["confidence"] >= 0.3 and decision["reason"] == "")
+
+
+def test_loop_check_holds_flat_to_its_default_gate_unless_told_otherwise():
+    from flat_ros.commands.loop_check import p_correct_gate
+    from flat_ros.registration.factory import build_registrar
+    flat = build_registrar("flat", preset="outdoor")
+    assert 0.5 < flat.min_p_correct < 1.0
+    assert p_correct_gate(-1.0, flat) == flat.min_p_correct
+    assert p_correct_gate(0.0, flat) == 0.0 and p_correct_gate(0.3, flat) == 0.3
+    assert p_correct_gate(-1.0, build_registrar("fpfh_ransac", preset="outdoor")) == 0.0

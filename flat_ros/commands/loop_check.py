@@ -28,12 +28,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_loop_policy_arguments(parser)
     parser.add_argument("--min-confidence", type=float, default=0.0, help="accept at confidence >= this")
     parser.add_argument("--min-inliers", type=int, default=0, help="accept with at least this many inliers")
-    parser.add_argument("--min-p-correct", type=float, default=0.0,
-                        help="accept at a calibrated p_correct >= this (FLAT with a calibration; default 0: off)")
+    parser.add_argument("--min-p-correct", type=float, default=-1.0,
+                        help="accept at a calibrated p_correct >= this (FLAT with a calibration); default -1: the "
+                             "registrar's default gate (the preset's, or the calibration's choice); 0: off")
     parser.add_argument("--min-overlap", type=float, default=0.3,
                         help="a candidate is a true loop when its scans overlap at least this much (ground truth)")
     add_registrar_arguments(parser)
     add_output_arguments(parser)
+
+
+def p_correct_gate(requested: float, registrar: object) -> float:
+    """The p_correct a candidate must reach: ``requested`` when >= 0 (0: no gate), else the registrar's default
+    gate (FLAT with a calibration: the preset's, or the calibration's choice; 0 for registrars without one)."""
+    if requested >= 0.0:
+        return requested
+    return float(getattr(registrar, "min_p_correct", None) or 0.0)
 
 
 def _percent(value: float | None) -> str:
@@ -56,12 +65,13 @@ def run(args: argparse.Namespace) -> int:
                              "--gt-file or --gt-kiss-icp")
         pairs = make_pairs(inputs, "loops", loop_radius=args.loop_radius, loop_min_gap_s=args.loop_min_gap,
                            loop_max_per_source=args.loop_max_per_source)
-    summary = check_loops(inputs, pairs, registrar_from_args(args), protocol_from_args(args),
-                          AcceptancePolicy(args.min_confidence, args.min_inliers, args.min_p_correct), args.out,
+    registrar = registrar_from_args(args)
+    gate = p_correct_gate(args.min_p_correct, registrar)
+    summary = check_loops(inputs, pairs, registrar, protocol_from_args(args),
+                          AcceptancePolicy(args.min_confidence, args.min_inliers, gate), args.out,
                           overlap_radius_from_args(args), args.min_overlap, flags, progress=not args.no_progress)
     print(f"{summary['candidates']} candidates, {summary['accepted']} accepted "
-          f"(confidence >= {args.min_confidence:g}, inliers >= {args.min_inliers}, p_correct >= "
-          f"{args.min_p_correct:g})")
+          f"(confidence >= {args.min_confidence:g}, inliers >= {args.min_inliers}, p_correct >= {gate:.4g})")
     if "at_thresholds" in summary:
         pr = summary["at_thresholds"]
         print(f"against {summary['ground_truth']}: {pr['true_loops']} true loops, "
@@ -72,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"100% precision at confidence >= {summary['full_precision_confidence']:.4g} "
                   f"(recall {_percent(summary['full_precision_recall'])})")
         if summary.get("full_precision_p_correct") is not None:
-            print(f"100% precision at p_correct >= {summary['full_precision_p_correct']:.4g} "
+            print(f"100% precision at p_correct >= {summary['full_precision_p_correct']:.8g} "
                   f"(recall {_percent(summary['full_precision_p_correct_recall'])})")
     print(f"outputs in {args.out}")
     return 0
