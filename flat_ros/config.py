@@ -30,22 +30,35 @@ def config_dirs() -> list[Path]:
 def find_config_file(name: str) -> Path:
     """Resolve a preset name (``indoor``) or a path to a YAML file; raise FileNotFoundError listing where it looked."""
     candidate = Path(name)
-    if candidate.suffix in (".yaml", ".yml") and candidate.is_file():
-        return candidate
-    looked = []
+    if candidate.suffix in (".yaml", ".yml"):
+        if candidate.is_file():
+            return candidate
+        raise FileNotFoundError(f"preset file {name} not found")
+    if candidate.is_file():
+        raise ValueError(f"preset {name} is not a .yaml or .yml file")
+    looked: list[str] = []
     for directory in config_dirs():
         path = directory / f"{name}.yaml"
-        looked.append(str(path))
         if path.is_file():
             return path
-    raise FileNotFoundError(f"preset '{name}' not found; looked in: {', '.join(looked)}")
+        if str(path) not in looked:
+            looked.append(str(path))
+    known = sorted({path.stem for directory in config_dirs() if directory.is_dir()   # not the training recipes
+                    for path in directory.glob("*.yaml") if not path.stem.startswith(("train_", "flat_node"))})
+    raise FileNotFoundError(f"preset '{name}' not found (presets: {', '.join(known)}; or a path to a .yaml file); "
+                            f"looked in: {', '.join(looked)}")
 
 
 def load_config(name: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """Load a preset (name or path), apply nested ``overrides`` and check that every section is present."""
     path = find_config_file(name)
     with open(path, "r", encoding="utf-8") as handle:
-        cfg = yaml.safe_load(handle)
+        try:
+            cfg = yaml.safe_load(handle)
+        except yaml.YAMLError as error:
+            mark = getattr(error, "problem_mark", None)
+            where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+            raise ValueError(f"{path}: not valid YAML{where}: {getattr(error, 'problem', None) or error}") from None
     if not isinstance(cfg, dict):
         raise ValueError(f"{path}: a preset must be a YAML mapping")
     missing = [s for s in REQUIRED_SECTIONS if s not in cfg]

@@ -54,3 +54,18 @@ def test_unknown_command_is_an_argparse_error_listing_the_commands():
                           timeout=120)
     assert done.returncode == 2
     assert "invalid choice: 'no-such-command'" in done.stderr and "'register'" in done.stderr
+
+
+def test_preset_errors_name_the_file_the_line_and_the_known_presets(tmp_path):
+    from flat_ros.config import load_config
+    (tmp_path / "broken.yaml").write_text("preprocessing: [1,\n")
+    with pytest.raises(ValueError, match=r"broken.yaml: not valid YAML \(line 2, column 1\)"):
+        load_config(str(tmp_path / "broken.yaml"))
+    with pytest.raises(FileNotFoundError, match=r"presets: indoor, indoor_paper, outdoor, outdoor_paper;") as missing:
+        load_config("indor")
+    assert "indor.yaml.yaml" not in str(missing.value) and "train_" not in str(missing.value)
+    with pytest.raises(FileNotFoundError, match="preset file .*nope.yaml not found"):
+        load_config(str(tmp_path / "nope.yaml"))
+    (tmp_path / "cloud.npy").write_bytes(b"")
+    with pytest.raises(ValueError, match="is not a .yaml or .yml file"):
+        load_config(str(tmp_path / "cloud.npy"))
