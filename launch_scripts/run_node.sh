@@ -22,6 +22,7 @@ while [[ $# -gt 0 ]]; do
     --target) target_topic="$2"; shift 2 ;;
     --namespace) extra+=(-r "__ns:=$2"); shift 2 ;;
     --sim-time) extra+=(-p use_sim_time:=true); shift ;;
+    -h|--help) sed -n '2,11p' "${BASH_SOURCE[0]}" | cut -c3-; exit 0 ;;
     *) extra+=("$1"); shift ;;
   esac
 done

@@ -74,6 +74,16 @@ def test_run_node_script_is_valid_bash_and_names_existing_files() -> None:
     assert "--params-file" in text and "~/source:=" in text
 
 
+def test_help_prints_usage_without_starting_the_node() -> None:
+    from flat_ros.ros.node_main import USAGE
+    node = subprocess.run([sys.executable, "-m", "flat_ros.ros.node_main", "--help"], capture_output=True, text=True,
+                          timeout=60, check=False)
+    assert node.returncode == 0 and node.stdout.strip() == USAGE.strip() and "rcl" not in node.stderr
+    script = subprocess.run(["bash", str(RUN_NODE), "-h"], capture_output=True, text=True, timeout=60, check=False)
+    assert script.returncode == 0 and script.stdout.startswith("Run flat_registration_node without `launch`")
+    assert "set -euo" not in script.stdout
+
+
 def read_lines(stream, lines: "queue.Queue[str]") -> None:
     for line in stream:
         lines.put(line)

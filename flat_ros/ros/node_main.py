@@ -17,6 +17,14 @@ from flat_ros.ros import dds
 from flat_ros.ros.node import RegistrationNode
 
 RCLError = rclpy_implementation.RCLError
+#: What ``--help`` prints (before rclpy starts: ROS would refuse the argument).
+USAGE = """usage: flat_registration_node --ros-args [--params-file FILE] [-r ~/source:=TOPIC] [-r ~/target:=TOPIC]
+                              [-p NAME:=VALUE ...]
+
+Point cloud registration with FLAT (or a classical baseline) as a ROS 2 node: clouds in on ~/source and
+~/target, the pose, its covariance, a quality verdict and the matched correspondences out.
+Defaults: config/flat_node.yaml; every parameter, topic and service: the README, "The ROS 2 node".
+launch_scripts/run_node.sh starts it with the shipped parameter file and remapped inputs."""
 #: Input callbacks, inference, control (services, timer, parameters) and one spare for middleware events.
 EXECUTOR_THREADS = 4
 
@@ -28,10 +36,15 @@ def main(argv: list[str] | None = None) -> int:
     one is replaced by a flag before rclpy installs its own, so that no KeyboardInterrupt can land in the middle of
     the cleanup (or after it, turning a clean exit into death by signal).
     """
+    args = sys.argv if argv is None else argv
+    own = args[1:args.index("--ros-args")] if "--ros-args" in args else args[1:]
+    if {"-h", "--help"} & set(own):
+        print(USAGE)
+        return 0
     interrupted = threading.Event()
     signal.signal(signal.SIGINT, lambda signum, frame: interrupted.set())
     dds_setup = dds.apply_shipped_profile()
-    rclpy.init(args=sys.argv if argv is None else argv)
+    rclpy.init(args=args)
     node: RegistrationNode | None = None
     executor: MultiThreadedExecutor | None = None
     try:
