@@ -118,7 +118,8 @@ def test_register_json_counts_non_finite_points_and_fails_a_cloud_without_finite
     holes = json.loads(runs["holes"].stdout.strip().splitlines()[-1])
     assert any(f"40 of its {len(source) + 40} points are not finite" in warning for warning in holes["warnings"])
     failed = json.loads(runs["nan"].stdout.strip().splitlines()[-1])
-    assert runs["nan"].returncode == 1 and failed["status"] == "failed" and not failed["accepted"]
+    assert runs["nan"].returncode == 1 and failed["status"] == "failed" and failed["success"] is False
+    assert not failed["accepted"]
     assert "no finite points" in failed["reason"]
 
 

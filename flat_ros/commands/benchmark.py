@@ -46,7 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--inlier-threshold", type=float, default=None,
                         help="inlier residual in metres (default: per protocol, 0.1 m indoor)")
     parser.add_argument("--limit", type=int, default=None, help="score only the first N pairs")
-    parser.add_argument("--out", default=None, help="write one JSON object per pair and method to this file")
+    parser.add_argument("--out", default=None,
+                        help="write the records to this file (a JSON list: one per pair, case and method)")
     parser.add_argument("--trusted", action="store_true", help="allow pickled 3DMatch .pth clouds (trusted only)")
     add_time_budget_argument(parser)
 

@@ -155,6 +155,7 @@ class RegistrationResult:
         """A JSON-serialisable summary (no per-correspondence arrays)."""
         out: dict[str, Any] = {
             "status": self.status,
+            "success": self.success,
             "reason": self.reason,
             "method": self.method,
             "device": self.device,
