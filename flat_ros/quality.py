@@ -15,8 +15,8 @@ from flat_ros.registration.result import COVARIANCE_CAP, COVARIANCE_FLOOR, Regis
 from flat_ros.registration.validation import degeneracy
 
 #: Names of the checks, in the order they are evaluated (also the keys of the rejection counters).
-CHECKS = ("registration_failed", "min_p_correct", "min_inliers", "min_inlier_ratio", "max_rmse", "min_confidence",
-          "min_fitness", "max_icp_translation", "max_icp_rotation", "degenerate")
+CHECKS = ("registration_failed", "untrained", "min_p_correct", "min_inliers", "min_inlier_ratio", "max_rmse",
+          "min_confidence", "min_fitness", "max_icp_translation", "max_icp_rotation", "degenerate")
 
 
 @dataclass(frozen=True)
@@ -108,6 +108,8 @@ def assess(result: RegistrationResult, thresholds: QualityThresholds) -> Quality
         failures.append(("registration_failed", result.reason or "registration failed"))
     else:
         t = thresholds
+        if not result.trained:
+            failures.append(("untrained", "the network has no trained weights: its answers are never accepted"))
         if result.p_correct is not None and gate > 0 and result.p_correct < gate:
             failures.append(("min_p_correct", f"p_correct {result.p_correct:.3f} < {gate:.3f}"))
         if result.inliers < t.min_inliers:

@@ -1,6 +1,8 @@
 """Acceptance verdicts: each threshold rejects with its reason, on real FPFH+RANSAC results and hand-made cases."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -41,6 +43,13 @@ def test_real_registration_is_accepted_and_thresholds_reject_it(room_result: Reg
     assert not strict.accepted
     assert strict.failed_checks == ("min_inliers", "max_rmse")
     assert f"{room_result.inliers} inliers < {room_result.inliers + 1}" in strict.reason
+
+
+def test_an_untrained_networks_answer_is_rejected_whatever_its_figures(room_result) -> None:
+    assert assess(room_result, QualityThresholds()).accepted
+    untrained = dataclasses.replace(room_result, trained=False)
+    report = assess(untrained, QualityThresholds())
+    assert not report.accepted and report.failed_checks == ("untrained",)
 
 
 def test_failed_registration_is_rejected_with_its_reason() -> None:

@@ -93,7 +93,7 @@ class RegistrationResult:
     answer meets the preset's success criterion (:mod:`flat_ros.registration.calibration`; 0 for a failure, None
     when the registrar has no calibration), ``evidence`` the features it was computed from, and ``accepted`` the
     verdict of the default gate: success and ``p_correct >= min_p_correct`` (success alone without a calibration;
-    never for an untrained network).
+    never when ``trained`` is False: a network without trained weights produced the answer).
     """
 
     T_target_source: np.ndarray
@@ -120,6 +120,7 @@ class RegistrationResult:
     accepted: bool = False
     min_p_correct: float | None = None
     evidence: dict[str, float] | None = None
+    trained: bool = True
 
     @property
     def inliers(self) -> int:
@@ -179,6 +180,7 @@ class RegistrationResult:
             "evidence": None if self.evidence is None else dict(self.evidence),
             "time_budget_s": self.time_budget_s,
             "heading_search": None if self.heading_search is None else dict(self.heading_search),
+            "trained": self.trained,
         }
         if self.T_learned is not None:
             out["T_learned"] = np.asarray(self.T_learned, dtype=float).tolist()
