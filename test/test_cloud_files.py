@@ -117,8 +117,10 @@ def test_wrong_shapes_and_dtypes(tmp_path):
     np.zeros(5, dtype="<f4").tofile(tmp_path / "short.bin")
     with pytest.raises(ValueError, match="expected an \\(N, 3\\) array of points, got shape \\(9,\\)"):
         load_cloud(tmp_path / "flat.npy")
-    with pytest.raises(ValueError, match="got shape \\(3, 4\\)"):
+    with pytest.raises(ValueError, match="got shape \\(3, 4\\) \\(x y z and more columns: save array\\[:, :3\\]\\)"):
         load_cloud(tmp_path / "four.npy")
+    with pytest.raises(ValueError, match="a directory, not a point cloud file"):
+        load_cloud(tmp_path)
     with pytest.raises(ValueError, match="expected numeric points"):
         load_cloud(tmp_path / "text.npy")
     with pytest.raises(ValueError, match="holds Python objects.*never unpickled") as refused:

@@ -30,11 +30,14 @@ def load_cloud(path: str | Path, trusted: bool = False, keep_non_finite: bool = 
     """
     path = Path(path)
     suffix = path.suffix.lower()
+    if path.is_dir():
+        raise ValueError(f"{path}: a directory, not a point cloud file")
     if suffix not in LOAD_SUFFIXES:
         raise ValueError(f"{path}: unknown point cloud extension {path.suffix!r}; known: {', '.join(LOAD_SUFFIXES)}")
     if suffix == ".pth" and not trusted:
         raise ValueError(f"{path}: a .pth file is a Python pickle, and unpickling can run arbitrary code; load it "
-                         f"with trusted=True only if you trust its source, or convert it once to .npy")
+                         f"with trusted=True (flat-ros: --trusted) only if you trust its source, or convert it once "
+                         f"to .npy")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
     if path.stat().st_size == 0:
@@ -158,7 +161,9 @@ def _write_open3d(path: Path, points: np.ndarray) -> None:
 def _finite_xyz(points: np.ndarray, path: Path, drop: bool = True) -> np.ndarray:
     """Check shape and dtype; with ``drop``, drop points with a non-finite coordinate and insist on at least one."""
     if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"{path}: expected an (N, 3) array of points, got shape {points.shape}")
+        extra = (" (x y z and more columns: save array[:, :3])" if points.ndim == 2 and points.shape[1] > 3
+                 else "")
+        raise ValueError(f"{path}: expected an (N, 3) array of points, got shape {points.shape}{extra}")
     if points.dtype.kind not in "iuf":
         raise ValueError(f"{path}: expected numeric points, got dtype {points.dtype}")
     points = points.astype(np.float64)
