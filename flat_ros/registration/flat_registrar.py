@@ -650,7 +650,7 @@ class FlatRegistrar:
             if self.calibration_warning:
                 result.warnings.append(self.calibration_warning)
         result.min_p_correct = self.min_p_correct
-        # an untrained network's answers are never accepted; without a calibration or a gate, every success is
+        # never an untrained network's answer; without a calibration or a gate, any success
         result.trained = self.trained
         result.accepted = result.success and self.trained and (result.p_correct is None or self.min_p_correct is None
                                                                or result.p_correct >= self.min_p_correct)
