@@ -37,13 +37,14 @@ def find_config_file(name: str) -> Path:
     if candidate.is_file():
         raise ValueError(f"preset {name} is not a .yaml or .yml file")
     looked: list[str] = []
-    for directory in config_dirs():
+    directories = config_dirs()
+    for directory in directories:
         path = directory / f"{name}.yaml"
         if path.is_file():
             return path
         if str(path) not in looked:
             looked.append(str(path))
-    known = sorted({path.stem for directory in config_dirs() if directory.is_dir()   # not the training recipes
+    known = sorted({path.stem for directory in directories if directory.is_dir()   # not the training recipes
                     for path in directory.glob("*.yaml") if not path.stem.startswith(("train_", "flat_node"))})
     raise FileNotFoundError(f"preset '{name}' not found (presets: {', '.join(known)}; or a path to a .yaml file); "
                             f"looked in: {', '.join(looked)}")

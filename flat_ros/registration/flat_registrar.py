@@ -181,18 +181,19 @@ class FlatRegistrar:
             LOG.warning("flat_ros: %s (preset %s)", UNTRAINED_WARNING, self.cfg["preset"])
         self.model.to(self.torch_device).eval()
         self.tolerance_moves = tolerance_moves(success_protocol(self.cfg))
-        self.calibration, self.calibration_warning = load_for_weights(path) if use_calibration else (None, "")
+        self.calibration, loaded_warning = load_for_weights(path) if use_calibration else (None, "")
+        calibration_notes = [loaded_warning] if loaded_warning else []
         if self.calibration is not None and self.calibration.steep_surfaces != self.heading_search.steep_surfaces:
             counted = {True: "steep-surface points", False: "all points"}
-            mismatch = (f"the calibration's fits counted {counted[self.calibration.steep_surfaces]}, this preset's "
-                        f"count {counted[self.heading_search.steep_surfaces]} (heading_search.steep_surfaces): "
-                        "p_correct may be off; refit with flat-ros calibrate")
-            self.calibration_warning = "; ".join(w for w in (self.calibration_warning, mismatch) if w)
+            calibration_notes.append(
+                f"the calibration's fits counted {counted[self.calibration.steep_surfaces]}, this preset's count "
+                f"{counted[self.heading_search.steep_surfaces]} (heading_search.steep_surfaces): p_correct may be "
+                "off; refit with flat-ros calibrate")
         if self.calibration is not None and refine != preset_refine:
-            mismatch = (f"the calibration was fitted on answers refined by the preset's '{preset_refine}', these are "
-                        f"refined by '{refine}': p_correct is not calibrated for them and the gate may reject right "
-                        "answers")
-            self.calibration_warning = "; ".join(w for w in (self.calibration_warning, mismatch) if w)
+            calibration_notes.append(
+                f"the calibration was fitted on answers refined by the preset's '{preset_refine}', these are refined "
+                f"by '{refine}': p_correct is not calibrated for them and the gate may reject right answers")
+        self.calibration_warning = "; ".join(calibration_notes)
         if self.calibration_warning:
             LOG.warning("flat_ros: %s", self.calibration_warning)
         preset_gate = checked_min_p_correct(self.cfg.get("min_p_correct"))
@@ -235,9 +236,10 @@ class FlatRegistrar:
         """One input cloud validated, voxelised and turned into its pyramid, exactly as ``register`` prepares it:
         (cleaned cloud, pyramid on the registrar's device); notes such as a point cap go to ``warnings``."""
         cloud = clean_cloud(points, name, int(self.cfg["preprocessing"]["min_points"]))
-        if len(cloud) < _num_rows(points):
-            warnings.append(f"{name} cloud: {_num_rows(points) - len(cloud)} of its {_num_rows(points)} points are "
-                            "not finite (NaN or infinite) and were dropped")
+        rows = _num_rows(points)
+        if len(cloud) < rows:
+            warnings.append(f"{name} cloud: {rows - len(cloud)} of its {rows} points are not finite (NaN or "
+                            "infinite) and were dropped")
         kind = degeneracy(cloud)
         if kind:
             raise InvalidCloudError("degenerate", f"{name} cloud is degenerate ({kind}): the relative pose is not "
